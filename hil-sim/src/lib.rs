@@ -1,0 +1,3 @@
+//! The robot's simulated twin. (Being written.)
+pub mod sensors;
+pub mod servo;

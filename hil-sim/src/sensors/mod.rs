@@ -1,0 +1,1 @@
+//! Simulated LiDAR, camera and IMU, and the worlds they see. (Being written.)

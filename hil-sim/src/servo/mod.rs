@@ -1,0 +1,1 @@
+//! The virtual STS3215. (Being written.)

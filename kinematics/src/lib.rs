@@ -1,0 +1,1 @@
+//! The robot model loaded from `config/robot.toml`: FK, IK, COM, head chain, URDF/MJCF export. (Being written.)

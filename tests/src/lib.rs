@@ -1,0 +1,63 @@
+//! Helpers for the cross-crate tests in `tests/tests/`: locating the workspace, the shared data, and the Python peers
+//! (vendor SDK, pinocchio, mcap readers) that results are checked against. Owns no robot logic.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The workspace root (the folder holding the root `Cargo.toml`).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+}
+
+/// `../shared` beside the project root: read-only reference data.
+pub fn shared_dir() -> PathBuf {
+    workspace_root().join("..").join("shared")
+}
+
+/// True when the run must not skip peer tests (set by `./run-tests` and so by CI).
+pub fn peers_required() -> bool {
+    std::env::var("HUMANOID_REQUIRE_PEERS").map(|v| v == "1").unwrap_or(false)
+}
+
+/// The Python interpreter of the peers' venv if it can import every module in `modules`.
+///
+/// Looks at `$HUMANOID_PYTHON`, then `<root>/.venv/bin/python`. When the peers are missing this returns `None` after
+/// printing a visible SKIP line, unless [`peers_required`] is set, in which case it panics: CI never skips.
+pub fn python_with(modules: &[&str]) -> Option<PathBuf> {
+    let candidates: Vec<PathBuf> = std::env::var_os("HUMANOID_PYTHON")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain(std::iter::once(workspace_root().join(".venv/bin/python")))
+        .collect();
+    let probe = modules.iter().map(|m| format!("import {m}")).collect::<Vec<_>>().join("; ");
+    for py in &candidates {
+        if !py.exists() {
+            continue;
+        }
+        let ok = Command::new(py).args(["-c", &probe]).output().map(|o| o.status.success()).unwrap_or(false);
+        if ok {
+            return Some(py.clone());
+        }
+    }
+    let msg = format!(
+        "python peers {modules:?} not found (looked at {candidates:?}); run ./run-tests, which creates .venv from tests/requirements.txt"
+    );
+    if peers_required() {
+        panic!("{msg}");
+    }
+    eprintln!("SKIP: {msg}");
+    None
+}
+
+/// Runs `python -c script args...` and returns stdout, panicking with stderr on failure.
+pub fn run_python(py: &Path, script: &str, args: &[&str]) -> String {
+    let out = Command::new(py).arg("-c").arg(script).args(args).output().expect("python runs");
+    assert!(
+        out.status.success(),
+        "python failed ({}):\n{}\n--- stdout ---\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
