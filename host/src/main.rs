@@ -1,1 +1,46 @@
-fn main() {}
+//! `humanoid`: the one binary on the robot and on a laptop — servo tools, the simulated twin, the robot model.
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+#[derive(Debug, Parser)]
+#[command(name = "humanoid", version, about = "18-DOF STS3215 humanoid: servos, model, simulator", long_about = None)]
+struct Cli {
+    /// Log filter (tracing EnvFilter syntax), e.g. `info`, `servo_ctl=debug`.
+    #[arg(long, global = true, env = "HUMANOID_LOG", default_value = "warn")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Feetech STS3215 bus tools: scan, read/write registers, ids, baud, calibration, monitor, bench, simulator.
+    Servo(cmd::servo::ServoArgs),
+    /// The robot model: URDF/MJCF export, forward and inverse kinematics.
+    Model(cmd::model::ModelArgs),
+    /// The simulated robot's sensors: record datasets.
+    Sim(cmd::sim::SimArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| {
+        eprintln!("warning: bad --log filter '{}', using 'warn'", cli.log);
+        tracing_subscriber::EnvFilter::new("warn")
+    });
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let result = match &cli.command {
+        Command::Servo(a) => cmd::servo::run(a),
+        Command::Model(a) => cmd::model::run(a),
+        Command::Sim(a) => cmd::sim::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

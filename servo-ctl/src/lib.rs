@@ -20,3 +20,23 @@ pub use decoder::{DecodeError, Decoder, Frame};
 pub use protocol::{BROADCAST_ID, EncodeError, Instruction, MAX_ID, PacketBuf, Request};
 pub use status::StatusBits;
 pub use table::{Register, TABLE, reg};
+
+#[cfg(feature = "std")]
+pub mod bus;
+#[cfg(feature = "std")]
+pub mod error;
+#[cfg(feature = "std")]
+pub mod ops;
+#[cfg(feature = "std")]
+pub mod tokio_bus;
+#[cfg(feature = "std")]
+pub mod transport;
+
+#[cfg(feature = "std")]
+pub use bus::{Bus, BusConfig, BusStats, ServoBus, ServoResult};
+#[cfg(feature = "std")]
+pub use error::ServoError;
+#[cfg(feature = "std")]
+pub use ops::{Goal, ScanHit, ServoOps, ServoState, StateFields, TorqueMode};
+#[cfg(feature = "std")]
+pub use transport::{SerialTransport, Transport, wire_time};

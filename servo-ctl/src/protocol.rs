@@ -127,11 +127,7 @@ pub const fn packet_len(params: usize) -> usize {
 }
 
 fn check_id(id: u8) -> Result<(), EncodeError> {
-    if id <= MAX_ID || id == BROADCAST_ID {
-        Ok(())
-    } else {
-        Err(EncodeError::BadId(id))
-    }
+    if id <= MAX_ID || id == BROADCAST_ID { Ok(()) } else { Err(EncodeError::BadId(id)) }
 }
 
 fn check_unicast(id: u8, instruction: Instruction) -> Result<(), EncodeError> {
@@ -317,7 +313,11 @@ impl<'a> Request<'a> {
         let instr = Instruction::from_code(code).ok_or(RequestError::UnknownInstruction(code))?;
         let bad = || RequestError::BadParams { instruction: instr.name(), got: params.len() };
         Ok(match instr {
-            Instruction::Ping | Instruction::Action | Instruction::Restore | Instruction::Reboot | Instruction::Reset => {
+            Instruction::Ping
+            | Instruction::Action
+            | Instruction::Restore
+            | Instruction::Reboot
+            | Instruction::Reset => {
                 if !params.is_empty() {
                     return Err(bad());
                 }
@@ -344,7 +344,9 @@ impl<'a> Request<'a> {
                 _ => return Err(bad()),
             },
             Instruction::SyncRead => match params {
-                [addr, len, ids @ ..] if *len > 0 && !ids.is_empty() => Request::SyncRead { addr: *addr, len: *len, ids },
+                [addr, len, ids @ ..] if *len > 0 && !ids.is_empty() => {
+                    Request::SyncRead { addr: *addr, len: *len, ids }
+                }
                 _ => return Err(bad()),
             },
             Instruction::SyncWrite => match params {

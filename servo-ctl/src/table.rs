@@ -24,7 +24,9 @@ pub enum Access {
 pub enum Encoding {
     Unsigned,
     /// Magnitude in the bits below `sign_bit`, sign in `sign_bit` (the STS convention for directions).
-    SignMagnitude { sign_bit: u8 },
+    SignMagnitude {
+        sign_bit: u8,
+    },
 }
 
 /// Physical unit of one raw count, and the SI unit it converts to.
@@ -202,7 +204,12 @@ impl Register {
         }
         let counts = si / self.unit.scale();
         if counts.abs() > 1e9 {
-            return Err(ValueError::OutOfRange { register: self.name, value: counts as i64, min: self.min, max: self.max });
+            return Err(ValueError::OutOfRange {
+                register: self.name,
+                value: counts as i64,
+                min: self.min,
+                max: self.max,
+            });
         }
         self.check(round(counts))
     }
@@ -290,7 +297,10 @@ pub const MEMORY_SIZE: usize = 0x47;
 pub fn by_name(name: &str) -> Option<&'static Register> {
     TABLE.iter().find(|r| {
         r.name.len() == name.len()
-            && r.name.bytes().zip(name.bytes()).all(|(a, b)| a == b || (a == b'_' && b == b'-') || a == b.to_ascii_lowercase())
+            && r.name
+                .bytes()
+                .zip(name.bytes())
+                .all(|(a, b)| a == b || (a == b'_' && b == b'-') || a == b.to_ascii_lowercase())
     })
 }
 

@@ -1,0 +1,4 @@
+//! One module per top-level subcommand.
+pub mod model;
+pub mod servo;
+pub mod sim;
