@@ -2,7 +2,7 @@
 //! yield a frame with a bad checksum; frames survive arbitrary garbage around them.
 
 use proptest::prelude::*;
-use servo_ctl::protocol::{self, Instruction, checksum};
+use servo_ctl::protocol::{self, Instruction};
 use servo_ctl::{Decoder, Frame};
 
 fn drain(d: &mut Decoder, bytes: &[u8], frames: &mut Vec<Frame>) {
@@ -21,11 +21,20 @@ fn drain(d: &mut Decoder, bytes: &[u8], frames: &mut Vec<Frame>) {
     }
 }
 
-fn valid_checksum(f: &Frame) -> bool {
-    // Re-encode and recompute: a yielded frame must be exactly a valid packet.
-    let p = protocol::encode(f.id, f.code, &f.params).unwrap();
-    let len = p[3];
-    checksum(f.id, len, f.code, &f.params) == p[p.len() - 1] && f.id != 0xFF
+/// The packet a frame stands for, with an independently computed checksum.
+fn packet_of(f: &Frame) -> Vec<u8> {
+    let len = (f.params.len() + 2) as u8;
+    let sum = f.params.iter().fold(f.id as u32 + len as u32 + f.code as u32, |a, &b| a + b as u32);
+    let mut p = vec![0xFF, 0xFF, f.id, len, f.code];
+    p.extend_from_slice(&f.params);
+    p.push(!(sum as u8));
+    p
+}
+
+/// A yielded frame must be a correctly checksummed packet that really occurs in the input.
+fn genuine(f: &Frame, input: &[u8]) -> bool {
+    let p = packet_of(f);
+    f.id != 0xFF && input.windows(p.len()).any(|w| w == p.as_slice())
 }
 
 fn any_packet() -> impl Strategy<Value = Vec<u8>> {
@@ -61,7 +70,7 @@ proptest! {
         let mut frames = Vec::new();
         drain(&mut d, &bytes, &mut frames);
         for f in &frames {
-            prop_assert!(valid_checksum(f));
+            prop_assert!(genuine(f, &bytes));
         }
     }
 
@@ -72,7 +81,7 @@ proptest! {
         let mut frames = Vec::new();
         drain(&mut d, &bytes, &mut frames);
         for f in &frames {
-            prop_assert!(valid_checksum(f));
+            prop_assert!(genuine(f, &bytes));
             prop_assert!(f.params.len() <= 6);
         }
     }
@@ -103,7 +112,7 @@ proptest! {
         let mut frames = Vec::new();
         drain(&mut d, &m, &mut frames);
         for f in &frames {
-            prop_assert!(valid_checksum(f));
+            prop_assert!(genuine(f, &m));
         }
     }
 

@@ -246,25 +246,47 @@ fn sim_config(c: &Connection, servos: u8, pacing: bool) -> SimBusConfig {
     SimBusConfig { servos, baud: c.baud, return_delay_us: c.return_delay_us, pacing }
 }
 
+/// An open bus, and the simulator serving it when it runs on a pty (dropped after the bus).
+pub struct OpenBus {
+    pub bus: Box<dyn ServoBus>,
+    _server: Option<PtyServer>,
+}
+
+#[cfg(feature = "vendor-sdk")]
+fn open_vendor(port: &str, baud: u32, cfg: &BusConfig) -> Result<Box<dyn ServoBus>> {
+    Ok(Box::new(servo_ctl::vendor::VendorBus::open(port, baud, cfg)?))
+}
+
+#[cfg(not(feature = "vendor-sdk"))]
+fn open_vendor(_port: &str, _baud: u32, _cfg: &BusConfig) -> Result<Box<dyn ServoBus>> {
+    bail!("--backend vendor: this build has no vendor SDK bridge (build host with feature `vendor-sdk`)")
+}
+
 /// Opens the bus the flags name.
-pub fn open_bus(c: &Connection) -> Result<Box<dyn ServoBus>> {
+pub fn open_bus(c: &Connection) -> Result<OpenBus> {
     if table::baud_code(c.baud).is_none() {
         bail!("--baud {}: {}", c.baud, ServoError::BadBaud(c.baud));
     }
     let cfg = bus_config(c)?;
-    let transport: Box<dyn servo_ctl::Transport> = if c.sim {
-        let bus = hil_sim::shared_bus(&sim_config(c, 18, true), &ServoParams::default());
-        Box::new(SimTransport::new(bus))
-    } else if let Some(port) = &c.port {
-        Box::new(SerialTransport::open(port, c.baud)?)
-    } else {
-        bail!("say where the servos are: --port /dev/ttyUSB0 (or a simulator's /dev/pts/N), or --sim");
-    };
-    match c.backend {
-        Backend::Native => Ok(Box::new(Bus::new(transport, cfg))),
-        Backend::Vendor => {
-            bail!("--backend vendor: this build has no vendor SDK bridge (build host with feature `vendor-sdk`)")
+    match (c.backend, c.sim, &c.port) {
+        (_, false, None) => {
+            bail!("say where the servos are: --port /dev/ttyUSB0 (or a simulator's /dev/pts/N), or --sim")
         }
+        (Backend::Native, true, _) => {
+            let bus = hil_sim::shared_bus(&sim_config(c, 18, true), &ServoParams::default());
+            Ok(OpenBus { bus: Box::new(Bus::new(SimTransport::new(bus), cfg)), _server: None })
+        }
+        (Backend::Native, false, Some(port)) => {
+            Ok(OpenBus { bus: Box::new(Bus::new(SerialTransport::open(port, c.baud)?, cfg)), _server: None })
+        }
+        // The SDK opens a device path: give it the simulator on a pty.
+        (Backend::Vendor, true, _) => {
+            let sim = hil_sim::shared_bus(&sim_config(c, 18, true), &ServoParams::default());
+            let server = PtyServer::spawn(sim).context("starting the simulated bus on a pty")?;
+            let path = server.path().to_string_lossy().into_owned();
+            Ok(OpenBus { bus: open_vendor(&path, c.baud, &cfg)?, _server: Some(server) })
+        }
+        (Backend::Vendor, false, Some(port)) => Ok(OpenBus { bus: open_vendor(port, c.baud, &cfg)?, _server: None }),
     }
 }
 
@@ -281,8 +303,8 @@ pub fn run(a: &ServoArgs) -> Result<()> {
         cmd => {
             // Validate everything before touching the bus.
             prevalidate(cmd)?;
-            let mut bus = open_bus(&a.conn)?;
-            run_on_bus(bus.as_mut(), &a.conn, cmd)
+            let mut open = open_bus(&a.conn)?;
+            run_on_bus(open.bus.as_mut(), &a.conn, cmd)
         }
     }
 }
@@ -707,10 +729,9 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> R
     let sim = hil_sim::shared_bus(&sim_config(c, servos, pacing), &ServoParams::default());
     let server = PtyServer::spawn(sim).context("starting the simulated bus on a pty")?;
     let path = server.path().to_string_lossy().into_owned();
-    let transport = SerialTransport::open(&path, c.baud)?;
     let mut bus: Box<dyn ServoBus> = match c.backend {
-        Backend::Native => Box::new(Bus::new(transport, cfg)),
-        Backend::Vendor => bail!("--backend vendor: this build has no vendor SDK bridge"),
+        Backend::Native => Box::new(Bus::new(SerialTransport::open(&path, c.baud)?, cfg)),
+        Backend::Vendor => open_vendor(&path, c.baud, &cfg)?,
     };
     let ids: Vec<u8> = (1..=servos).collect();
     let fields = StateFields::Motion;
