@@ -1,1 +1,23 @@
-//! The shared vocabulary: stamps, poses, sensor frames, ROS 2 message types (CDR), MCAP read/write. (Being written.)
+//! The shared vocabulary of the robot's data: one timestamp type ([`Stamp`], integer nanoseconds), frame names and
+//! stamped transforms, sensor frames (LiDAR frames with per-point time, images, IMU samples, joint states, the camera
+//! model), the ROS 2 message types we exchange ([`ros`], serde structs in `.msg` order), their CDR encoding as ROS 2
+//! writes it ([`cdr`]), and MCAP recordings in the ROS 2 profile ([`mcap_io`]).
+//!
+//! It must not know where data comes from or what is done with it: no simulator, no robot model, no algorithm.
+//! Everything that produces or consumes sensor data depends on this crate; it depends on nothing of ours.
+
+pub mod cdr;
+pub mod convert;
+mod error;
+pub mod mcap_io;
+pub mod pose;
+pub mod ros;
+pub mod sensor;
+mod stamp;
+
+pub use error::MsgsError;
+pub use mcap_io::{McapMessage, McapReader, McapSummary, McapWriter, Qos, Topic};
+pub use pose::{StampedTransform, Trajectory, frames};
+pub use ros::RosMessage;
+pub use sensor::{CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, LidarPoint};
+pub use stamp::Stamp;

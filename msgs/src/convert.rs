@@ -1,0 +1,532 @@
+//! Conversions between the vocabulary types and the ROS 2 messages that carry them.
+//!
+//! LiDAR frames travel as `sensor_msgs/PointCloud2` with the fields below (24 bytes a point, little-endian, one
+//! row). The time field is named `t`, `uint32` nanoseconds after `header.stamp` (the Ouster convention that FAST-LIO
+//! and KISS-ICP read); `intensity` is Livox reflectivity as `float32`, and `tag` / `line` keep Livox's meaning:
+//!
+//! | field | offset | type |
+//! | --- | --- | --- |
+//! | x, y, z | 0, 4, 8 | float32 |
+//! | intensity | 12 | float32 |
+//! | tag | 16 | uint8 |
+//! | line | 17 | uint8 |
+//! | t | 20 | uint32 |
+//!
+//! Reading accepts other drivers' layouts too: `float64` coordinates, `uint8`/`uint16` intensity or `reflectivity`,
+//! time as `t`/`offset_time` (`uint32` ns), `time` (`float32` s after the stamp) or `timestamp` (`float64`
+//! absolute, s or ns), big-endian data, several rows.
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+
+use crate::MsgsError;
+use crate::ros::geometry_msgs::{self as gm, TransformStamped};
+use crate::ros::nav_msgs::Odometry;
+use crate::ros::sensor_msgs::{self as sm, PointField};
+use crate::ros::std_msgs::Header;
+use crate::sensor::{CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, LidarPoint};
+use crate::{Stamp, StampedTransform};
+
+/// A header for `frame_id` at `stamp`.
+pub fn header(stamp: Stamp, frame_id: &str) -> Header {
+    Header { stamp: stamp.to_ros(), frame_id: frame_id.to_string() }
+}
+
+pub fn stamp_of(header: &Header) -> Stamp {
+    Stamp::from_ros(header.stamp)
+}
+
+pub fn quaternion_to_ros(q: &UnitQuaternion<f64>) -> gm::Quaternion {
+    gm::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }
+}
+
+/// Normalises; a zero quaternion (which some drivers send for "unknown") becomes the identity.
+pub fn quaternion_from_ros(q: &gm::Quaternion) -> UnitQuaternion<f64> {
+    let raw = Quaternion::new(q.w, q.x, q.y, q.z);
+    if raw.norm() < 1e-12 { UnitQuaternion::identity() } else { UnitQuaternion::from_quaternion(raw) }
+}
+
+pub fn vector_to_ros(v: &Vector3<f64>) -> gm::Vector3 {
+    gm::Vector3 { x: v.x, y: v.y, z: v.z }
+}
+
+pub fn vector_from_ros(v: &gm::Vector3) -> Vector3<f64> {
+    Vector3::new(v.x, v.y, v.z)
+}
+
+pub fn pose_to_ros(p: &Isometry3<f64>) -> gm::Pose {
+    let t = &p.translation.vector;
+    gm::Pose { position: gm::Point { x: t.x, y: t.y, z: t.z }, orientation: quaternion_to_ros(&p.rotation) }
+}
+
+pub fn pose_from_ros(p: &gm::Pose) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(p.position.x, p.position.y, p.position.z),
+        quaternion_from_ros(&p.orientation),
+    )
+}
+
+pub fn transform_to_ros(p: &Isometry3<f64>) -> gm::Transform {
+    gm::Transform { translation: vector_to_ros(&p.translation.vector), rotation: quaternion_to_ros(&p.rotation) }
+}
+
+pub fn transform_from_ros(t: &gm::Transform) -> Isometry3<f64> {
+    Isometry3::from_parts(Translation3::from(vector_from_ros(&t.translation)), quaternion_from_ros(&t.rotation))
+}
+
+impl StampedTransform {
+    pub fn to_ros(&self) -> TransformStamped {
+        TransformStamped {
+            header: header(self.stamp, &self.parent),
+            child_frame_id: self.child.clone(),
+            transform: transform_to_ros(&self.transform),
+        }
+    }
+
+    pub fn from_ros(t: &TransformStamped) -> StampedTransform {
+        StampedTransform {
+            stamp: stamp_of(&t.header),
+            parent: t.header.frame_id.clone(),
+            child: t.child_frame_id.clone(),
+            transform: transform_from_ros(&t.transform),
+        }
+    }
+}
+
+/// A `nav_msgs/Odometry` of `T_frame_child` with the twist of `child` expressed in `child` (ROS convention);
+/// covariances zero (the truth) unless set afterwards.
+pub fn odometry(
+    stamp: Stamp,
+    frame: &str,
+    child: &str,
+    pose: &Isometry3<f64>,
+    linear_in_child: &Vector3<f64>,
+    angular_in_child: &Vector3<f64>,
+) -> Odometry {
+    Odometry {
+        header: header(stamp, frame),
+        child_frame_id: child.to_string(),
+        pose: gm::PoseWithCovariance { pose: pose_to_ros(pose), covariance: [0.0; 36] },
+        twist: gm::TwistWithCovariance {
+            twist: gm::Twist { linear: vector_to_ros(linear_in_child), angular: vector_to_ros(angular_in_child) },
+            covariance: [0.0; 36],
+        },
+    }
+}
+
+const POINT_STEP: u32 = 24;
+
+fn field(name: &str, offset: u32, datatype: u8) -> PointField {
+    PointField { name: name.to_string(), offset, datatype, count: 1 }
+}
+
+impl LidarFrame {
+    /// The frame as a one-row `PointCloud2` in the layout of this module's table.
+    pub fn to_pointcloud2(&self) -> sm::PointCloud2 {
+        let mut data = Vec::with_capacity(self.points.len() * POINT_STEP as usize);
+        for p in &self.points {
+            data.extend_from_slice(&p.x.to_le_bytes());
+            data.extend_from_slice(&p.y.to_le_bytes());
+            data.extend_from_slice(&p.z.to_le_bytes());
+            data.extend_from_slice(&p.intensity.to_le_bytes());
+            data.extend_from_slice(&[p.tag, p.line, 0, 0]);
+            data.extend_from_slice(&p.offset_ns.to_le_bytes());
+        }
+        let n = self.points.len() as u32;
+        sm::PointCloud2 {
+            header: header(self.stamp, &self.frame_id),
+            height: 1,
+            width: n,
+            fields: vec![
+                field("x", 0, PointField::FLOAT32),
+                field("y", 4, PointField::FLOAT32),
+                field("z", 8, PointField::FLOAT32),
+                field("intensity", 12, PointField::FLOAT32),
+                field("tag", 16, PointField::UINT8),
+                field("line", 17, PointField::UINT8),
+                field("t", 20, PointField::UINT32),
+            ],
+            is_bigendian: false,
+            point_step: POINT_STEP,
+            row_step: POINT_STEP * n,
+            data,
+            is_dense: self.points.iter().all(|p| p.x.is_finite() && p.y.is_finite() && p.z.is_finite()),
+        }
+    }
+
+    /// Reads a `PointCloud2` of this or another driver's layout (see the module docs). Points with a non-finite
+    /// coordinate are left out. When point times precede `header.stamp`, the frame stamp moves to the earliest.
+    pub fn from_pointcloud2(msg: &sm::PointCloud2) -> Result<LidarFrame, MsgsError> {
+        let cloud = CloudView::new(msg)?;
+        let x = cloud.field(&["x"]).ok_or(MsgsError::MissingField { field: "x" })?;
+        let y = cloud.field(&["y"]).ok_or(MsgsError::MissingField { field: "y" })?;
+        let z = cloud.field(&["z"]).ok_or(MsgsError::MissingField { field: "z" })?;
+        let intensity = cloud.field(&["intensity", "reflectivity"]);
+        let tag = cloud.field(&["tag"]);
+        let line = cloud.field(&["line", "ring"]);
+        let time = cloud.field(&["t", "offset_time", "time", "timestamp"]);
+        let stamp = stamp_of(&msg.header);
+
+        // Point times as i64 ns relative to the header stamp.
+        let rel_ns = |i: usize| -> i64 {
+            let Some(f) = &time else { return 0 };
+            match (f.name.as_str(), f.datatype) {
+                ("timestamp", _) => {
+                    let v = cloud.read_f64(i, f);
+                    // Absolute: nanoseconds if it is that large, else seconds.
+                    let abs_ns = if v.abs() > 1e12 { v } else { v * 1e9 };
+                    (abs_ns - stamp.nanos() as f64).round() as i64
+                }
+                (_, PointField::FLOAT32 | PointField::FLOAT64) => (cloud.read_f64(i, f) * 1e9).round() as i64,
+                _ => cloud.read_f64(i, f).round() as i64,
+            }
+        };
+        let n = cloud.len();
+        let rel: Vec<i64> = (0..n).map(rel_ns).collect();
+        let min_rel = rel.iter().copied().min().unwrap_or(0).min(0);
+        let mut points = Vec::with_capacity(n);
+        for (i, r) in rel.iter().enumerate() {
+            let p = LidarPoint {
+                x: cloud.read_f64(i, &x) as f32,
+                y: cloud.read_f64(i, &y) as f32,
+                z: cloud.read_f64(i, &z) as f32,
+                intensity: intensity.as_ref().map_or(0.0, |f| cloud.read_f64(i, f) as f32),
+                tag: tag.as_ref().map_or(0, |f| cloud.read_f64(i, f) as u8),
+                line: line.as_ref().map_or(0, |f| cloud.read_f64(i, f) as u8),
+                offset_ns: u32::try_from(r - min_rel).map_err(|_| MsgsError::PointTime { index: i, offset_ns: *r })?,
+            };
+            if p.x.is_finite() && p.y.is_finite() && p.z.is_finite() {
+                points.push(p);
+            }
+        }
+        Ok(LidarFrame { stamp: stamp.add_nanos(min_rel), frame_id: msg.header.frame_id.clone(), points })
+    }
+}
+
+struct FieldRef {
+    name: String,
+    offset: usize,
+    datatype: u8,
+}
+
+struct CloudView<'a> {
+    msg: &'a sm::PointCloud2,
+}
+
+impl<'a> CloudView<'a> {
+    fn new(msg: &'a sm::PointCloud2) -> Result<Self, MsgsError> {
+        let (w, h, step, row) =
+            (msg.width as usize, msg.height as usize, msg.point_step as usize, msg.row_step as usize);
+        if row < w * step || msg.data.len() < row * h.saturating_sub(1) + w * step {
+            return Err(MsgsError::CloudSize {
+                width: msg.width,
+                height: msg.height,
+                row_step: msg.row_step,
+                len: msg.data.len(),
+            });
+        }
+        for f in &msg.fields {
+            let size = PointField::datatype_size(f.datatype)
+                .ok_or_else(|| MsgsError::FieldType { field: f.name.clone(), datatype: f.datatype })?;
+            if f.offset as usize + size > step {
+                return Err(MsgsError::FieldOffset {
+                    field: f.name.clone(),
+                    offset: f.offset,
+                    point_step: msg.point_step,
+                });
+            }
+        }
+        Ok(CloudView { msg })
+    }
+
+    fn len(&self) -> usize {
+        self.msg.width as usize * self.msg.height as usize
+    }
+
+    fn field(&self, names: &[&str]) -> Option<FieldRef> {
+        names.iter().find_map(|n| {
+            self.msg.fields.iter().find(|f| f.name == *n).map(|f| FieldRef {
+                name: f.name.clone(),
+                offset: f.offset as usize,
+                datatype: f.datatype,
+            })
+        })
+    }
+
+    fn read_f64(&self, i: usize, f: &FieldRef) -> f64 {
+        let (w, step, row) = (self.msg.width as usize, self.msg.point_step as usize, self.msg.row_step as usize);
+        let at = (i / w) * row + (i % w) * step + f.offset;
+        let size = PointField::datatype_size(f.datatype).unwrap_or(1);
+        let mut b = [0u8; 8];
+        b[..size].copy_from_slice(&self.msg.data[at..at + size]);
+        if self.msg.is_bigendian {
+            b[..size].reverse();
+        }
+        match f.datatype {
+            PointField::INT8 => f64::from(b[0] as i8),
+            PointField::UINT8 => f64::from(b[0]),
+            PointField::INT16 => f64::from(i16::from_le_bytes([b[0], b[1]])),
+            PointField::UINT16 => f64::from(u16::from_le_bytes([b[0], b[1]])),
+            PointField::INT32 => f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            PointField::UINT32 => f64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            PointField::FLOAT32 => f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            _ => f64::from_le_bytes(b),
+        }
+    }
+}
+
+impl Image {
+    pub fn to_ros(&self) -> sm::Image {
+        sm::Image {
+            header: header(self.stamp, &self.frame_id),
+            height: self.height,
+            width: self.width,
+            encoding: self.encoding.ros_name().to_string(),
+            is_bigendian: 0,
+            step: self.step() as u32,
+            data: self.data.clone(),
+        }
+    }
+
+    /// Reads an image of a known encoding; rows padded beyond `width` are repacked, big-endian pixels swapped.
+    pub fn from_ros(msg: &sm::Image) -> Result<Image, MsgsError> {
+        let encoding = ImageEncoding::from_ros_name(&msg.encoding)
+            .ok_or_else(|| MsgsError::ImageEncoding { encoding: msg.encoding.clone() })?;
+        let bpp = encoding.bytes_per_pixel();
+        let (w, h, step) = (msg.width as usize, msg.height as usize, msg.step as usize);
+        if step < w * bpp || msg.data.len() < step * h {
+            return Err(MsgsError::ImageSize {
+                encoding: encoding.ros_name(),
+                width: msg.width,
+                height: msg.height,
+                len: msg.data.len(),
+                expected: step.max(w * bpp) * h,
+            });
+        }
+        let mut data = Vec::with_capacity(w * h * bpp);
+        for r in 0..h {
+            data.extend_from_slice(&msg.data[r * step..r * step + w * bpp]);
+        }
+        if msg.is_bigendian != 0 && bpp > 1 && encoding != ImageEncoding::Rgb8 {
+            data.chunks_exact_mut(bpp).for_each(|px| px.reverse());
+        }
+        Ok(Image {
+            stamp: stamp_of(&msg.header),
+            frame_id: msg.header.frame_id.clone(),
+            width: msg.width,
+            height: msg.height,
+            encoding,
+            data,
+        })
+    }
+}
+
+impl ImuSample {
+    pub fn to_ros(&self) -> sm::Imu {
+        let diag = |v: f64| [v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v];
+        // REP 145: element 0 of the covariance at -1 says "no orientation estimate".
+        let (orientation, orientation_covariance) = match &self.orientation {
+            Some(q) => (quaternion_to_ros(q), [0.0; 9]),
+            None => (gm::Quaternion::default(), [-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        };
+        sm::Imu {
+            header: header(self.stamp, &self.frame_id),
+            orientation,
+            orientation_covariance,
+            angular_velocity: vector_to_ros(&self.angular_velocity),
+            angular_velocity_covariance: diag(self.gyro_variance),
+            linear_acceleration: vector_to_ros(&self.linear_acceleration),
+            linear_acceleration_covariance: diag(self.accel_variance),
+        }
+    }
+
+    pub fn from_ros(msg: &sm::Imu) -> ImuSample {
+        ImuSample {
+            stamp: stamp_of(&msg.header),
+            frame_id: msg.header.frame_id.clone(),
+            angular_velocity: vector_from_ros(&msg.angular_velocity),
+            linear_acceleration: vector_from_ros(&msg.linear_acceleration),
+            orientation: (msg.orientation_covariance[0] >= 0.0).then(|| quaternion_from_ros(&msg.orientation)),
+            gyro_variance: msg.angular_velocity_covariance[0].max(0.0),
+            accel_variance: msg.linear_acceleration_covariance[0].max(0.0),
+        }
+    }
+}
+
+impl JointStateSample {
+    pub fn to_ros(&self) -> sm::JointState {
+        sm::JointState {
+            header: header(self.stamp, ""),
+            name: self.names.clone(),
+            position: self.position.clone(),
+            velocity: self.velocity.clone(),
+            effort: self.effort.clone(),
+        }
+    }
+
+    /// Checks that every non-empty array has one entry a name.
+    pub fn from_ros(msg: &sm::JointState) -> Result<JointStateSample, MsgsError> {
+        for (what, len) in
+            [("position", msg.position.len()), ("velocity", msg.velocity.len()), ("effort", msg.effort.len())]
+        {
+            if len != 0 && len != msg.name.len() {
+                return Err(MsgsError::JointStateLength { field: what, len, names: msg.name.len() });
+            }
+        }
+        Ok(JointStateSample {
+            stamp: stamp_of(&msg.header),
+            names: msg.name.clone(),
+            position: msg.position.clone(),
+            velocity: msg.velocity.clone(),
+            effort: msg.effort.clone(),
+        })
+    }
+}
+
+impl CameraIntrinsics {
+    /// `sensor_msgs/CameraInfo` with the `plumb_bob` model, `R = I` and `P = [K | 0]` (a monocular camera).
+    pub fn to_camera_info(&self, stamp: Stamp, frame_id: &str) -> sm::CameraInfo {
+        let (fx, fy, cx, cy) = (self.fx, self.fy, self.cx, self.cy);
+        sm::CameraInfo {
+            header: header(stamp, frame_id),
+            height: self.height,
+            width: self.width,
+            distortion_model: "plumb_bob".to_string(),
+            d: self.distortion.to_vec(),
+            k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            binning_x: 0,
+            binning_y: 0,
+            roi: sm::RegionOfInterest::default(),
+        }
+    }
+
+    /// Reads `plumb_bob` (or `rational_polynomial` with its extra terms zero, or no distortion) camera info.
+    pub fn from_camera_info(msg: &sm::CameraInfo) -> Result<CameraIntrinsics, MsgsError> {
+        let mut distortion = [0.0; 5];
+        match msg.distortion_model.as_str() {
+            "plumb_bob" | "rational_polynomial" | "" => {
+                if msg.distortion_model == "rational_polynomial" && msg.d.iter().skip(5).any(|v| *v != 0.0) {
+                    return Err(MsgsError::DistortionModel { model: msg.distortion_model.clone() });
+                }
+                for (slot, v) in distortion.iter_mut().zip(&msg.d) {
+                    *slot = *v;
+                }
+            }
+            other => return Err(MsgsError::DistortionModel { model: other.to_string() }),
+        }
+        if msg.k[0] <= 0.0 || msg.k[4] <= 0.0 {
+            return Err(MsgsError::Intrinsics { fx: msg.k[0], fy: msg.k[4] });
+        }
+        Ok(CameraIntrinsics {
+            width: msg.width,
+            height: msg.height,
+            fx: msg.k[0],
+            fy: msg.k[4],
+            cx: msg.k[2],
+            cy: msg.k[5],
+            distortion,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ros::RosMessage;
+
+    #[test]
+    fn lidar_frame_roundtrips_through_cdr() {
+        let frame = LidarFrame {
+            stamp: Stamp(1_700_000_000_000_000_000),
+            frame_id: "lidar".into(),
+            points: (0..100)
+                .map(|i| LidarPoint {
+                    x: i as f32,
+                    y: -(i as f32) * 0.5,
+                    z: 0.25,
+                    intensity: 42.0,
+                    tag: (i % 3) as u8,
+                    line: 0,
+                    offset_ns: i * 10_000,
+                })
+                .collect(),
+        };
+        let msg = frame.to_pointcloud2();
+        assert_eq!(msg.data.len(), 2400);
+        let back = sm::PointCloud2::from_cdr(&msg.to_cdr().expect("encodes")).expect("decodes");
+        assert_eq!(LidarFrame::from_pointcloud2(&back).expect("layout"), frame);
+    }
+
+    #[test]
+    fn reads_a_float_time_layout_and_rebases_negative_times() {
+        // x y z float32 and `time` float32 seconds relative to the stamp (the Velodyne driver's layout).
+        let mut data = Vec::new();
+        for (i, t) in [-0.01f32, 0.0, 0.05].iter().enumerate() {
+            for v in [i as f32, 0.0, 1.0, *t] {
+                data.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let msg = sm::PointCloud2 {
+            header: header(Stamp(1_000_000_000), "velodyne"),
+            height: 1,
+            width: 3,
+            fields: vec![
+                field("x", 0, PointField::FLOAT32),
+                field("y", 4, PointField::FLOAT32),
+                field("z", 8, PointField::FLOAT32),
+                field("time", 12, PointField::FLOAT32),
+            ],
+            is_bigendian: false,
+            point_step: 16,
+            row_step: 48,
+            data,
+            is_dense: true,
+        };
+        let f = LidarFrame::from_pointcloud2(&msg).expect("reads");
+        assert_eq!(f.stamp, Stamp(990_000_000));
+        assert_eq!(f.points[0].offset_ns, 0);
+        assert!((i64::from(f.points[2].offset_ns) - 60_000_000).abs() < 10);
+        let mut bad = msg.clone();
+        bad.row_step = 10;
+        assert!(matches!(LidarFrame::from_pointcloud2(&bad), Err(MsgsError::CloudSize { .. })));
+        bad = msg;
+        bad.fields.retain(|f| f.name != "y");
+        assert!(matches!(LidarFrame::from_pointcloud2(&bad), Err(MsgsError::MissingField { field: "y" })));
+    }
+
+    #[test]
+    fn imu_without_orientation_says_so() {
+        let s = ImuSample {
+            stamp: Stamp(5),
+            frame_id: "imu".into(),
+            angular_velocity: Vector3::new(0.1, 0.2, 0.3),
+            linear_acceleration: Vector3::new(0.0, 0.0, 9.81),
+            orientation: None,
+            gyro_variance: 1e-4,
+            accel_variance: 1e-3,
+        };
+        let msg = s.to_ros();
+        assert_eq!(msg.orientation_covariance[0], -1.0);
+        assert_eq!(msg.angular_velocity_covariance[4], 1e-4);
+        assert_eq!(ImuSample::from_ros(&msg), s);
+    }
+
+    #[test]
+    fn camera_info_roundtrips() {
+        let c = CameraIntrinsics {
+            width: 640,
+            height: 480,
+            fx: 600.0,
+            fy: 601.0,
+            cx: 320.0,
+            cy: 240.0,
+            distortion: [0.1, -0.2, 0.001, 0.002, 0.0],
+        };
+        let info = c.to_camera_info(Stamp(0), "camera");
+        assert_eq!(CameraIntrinsics::from_camera_info(&info).expect("plumb_bob"), c);
+        let mut other = info;
+        other.distortion_model = "equidistant".into();
+        assert!(CameraIntrinsics::from_camera_info(&other).is_err());
+    }
+}
