@@ -22,9 +22,17 @@ enum Command {
     Model(cmd::model::ModelArgs),
     /// The simulated robot's sensors: record datasets.
     Sim(cmd::sim::SimArgs),
+    /// Walk: the ZMP gait against the simulated servos (--sim) or the robot (--port).
+    Walk(cmd::walk::WalkArgs),
 }
 
 fn main() -> std::process::ExitCode {
+    // Die quietly on a closed pipe (`humanoid model urdf | head`) like any Unix tool, instead of panicking in println!.
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| {
         eprintln!("warning: bad --log filter '{}', using 'warn'", cli.log);
@@ -35,6 +43,7 @@ fn main() -> std::process::ExitCode {
         Command::Servo(a) => cmd::servo::run(a),
         Command::Model(a) => cmd::model::run(a),
         Command::Sim(a) => cmd::sim::run(a),
+        Command::Walk(a) => cmd::walk::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

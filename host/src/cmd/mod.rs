@@ -2,3 +2,4 @@
 pub mod model;
 pub mod servo;
 pub mod sim;
+pub mod walk;

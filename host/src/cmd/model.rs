@@ -124,7 +124,10 @@ fn fk(model: &RobotModel, q_text: &str, as_json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn parse_foot(text: &str) -> anyhow::Result<(Vector3<f64>, Option<(f64, f64)>)> {
+/// A foot target: position, and roll/pitch if given.
+type FootTarget = (Vector3<f64>, Option<(f64, f64)>);
+
+fn parse_foot(text: &str) -> anyhow::Result<FootTarget> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     if parts.len() != 3 && parts.len() != 5 {
         bail!("--foot takes \"x,y,z\" or \"x,y,z,roll,pitch\", got {text:?}");

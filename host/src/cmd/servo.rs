@@ -655,10 +655,19 @@ fn apply_fault(bus: &mut hil_sim::SimBus, spec: &str, params: &ServoParams) -> R
         "late" => f.late_s = num("late")?,
         "corrupt" => f.corrupt_byte = Some(num("corrupt")? as usize),
         "truncate" => f.truncate_to = Some(num("truncate")? as usize),
-        "overload" => return Ok(bus.force_error_bits(id, servo_ctl::StatusBits::OVERLOAD)),
-        "overheat" => return Ok(bus.force_error_bits(id, servo_ctl::StatusBits::OVERHEAT)),
-        "voltage" => return Ok(bus.force_error_bits(id, servo_ctl::StatusBits::VOLTAGE)),
-        "sag" => return Ok(bus.set_supply_voltage(id, num("sag")?)),
+        "overload" | "overheat" | "voltage" => {
+            let bits = match kind {
+                "overload" => servo_ctl::StatusBits::OVERLOAD,
+                "overheat" => servo_ctl::StatusBits::OVERHEAT,
+                _ => servo_ctl::StatusBits::VOLTAGE,
+            };
+            bus.force_error_bits(id, bits);
+            return Ok(());
+        }
+        "sag" => {
+            bus.set_supply_voltage(id, num("sag")?);
+            return Ok(());
+        }
         "duplicate" => {
             bus.add_servo(hil_sim::servo::VirtualServo::new(id, params.clone()));
             return Ok(());
@@ -756,7 +765,7 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> R
                     ServoError::Fault { .. } => "fault",
                     _ => "other",
                 };
-                if error_kinds.get(kind).is_none() {
+                if !error_kinds.contains_key(kind) {
                     tracing::warn!("bench: first {kind} error: {e}");
                 }
                 *error_kinds.entry(kind).or_insert(0u64) += 1;

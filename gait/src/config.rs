@@ -1,0 +1,205 @@
+//! `config/gait.toml` as a typed, validated struct. Every check names its key, so a bad file or flag is refused with
+//! a message that says what to change.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::GaitError;
+
+/// The shipped defaults, `config/gait.toml`, as text.
+pub const DEFAULT_GAIT_TOML: &str = include_str!("../../config/gait.toml");
+
+/// Which COM trajectory drives the walk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GaitKind {
+    /// ZMP preview control on the cart-table model (Kajita 2003).
+    Preview,
+    /// The humanoid paper's gait (§4.2): ZMP taken as the COM projection (Eq. 29), sinusoidal lateral sway.
+    Baseline,
+}
+
+/// Swing-foot trajectory shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SwingProfile {
+    /// Quintic progress (zero velocity and acceleration at lift-off and touch-down) and a smooth `τ³(1−τ)³` height.
+    Quintic,
+    /// The paper's sinusoidal profile: cycloid progress `τ − sin(2πτ)/2π`, height `(1 − cos 2πτ)/2`.
+    Sinusoid,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WalkConfig {
+    pub gait: GaitKind,
+    pub steps: u32,
+    pub step_length: f64,
+    pub step_width: f64,
+    pub period: f64,
+    pub double_support_ratio: f64,
+    pub step_height: f64,
+    pub swing_profile: SwingProfile,
+    pub start_duration: f64,
+    pub stop_duration: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BodyConfig {
+    pub pelvis_height: f64,
+    pub arm_swing: f64,
+    pub shoulder_roll: f64,
+    pub elbow: f64,
+    pub head_pan: f64,
+    pub head_tilt: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreviewConfig {
+    pub control_rate_hz: f64,
+    pub horizon: f64,
+    pub qe: f64,
+    pub r: f64,
+    pub zmp_offset_x: f64,
+    pub zmp_offset_y: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineConfig {
+    pub sway_amplitude: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    pub max_joint_speed: f64,
+    pub min_zmp_ref_margin: f64,
+}
+
+/// The whole gait configuration (`config/gait.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GaitConfig {
+    pub walk: WalkConfig,
+    pub body: BodyConfig,
+    pub preview: PreviewConfig,
+    pub baseline: BaselineConfig,
+    pub limits: LimitsConfig,
+}
+
+impl Default for GaitConfig {
+    fn default() -> Self {
+        // The shipped file is compiled in and checked by a unit test.
+        GaitConfig::from_toml_str(DEFAULT_GAIT_TOML).expect("config/gait.toml is valid")
+    }
+}
+
+fn check(key: &'static str, value: f64, ok: bool, reason: &str) -> Result<(), GaitError> {
+    if !value.is_finite() {
+        return Err(GaitError::Invalid { key, value, reason: "must be a finite number".into() });
+    }
+    if !ok {
+        return Err(GaitError::Invalid { key, value, reason: reason.into() });
+    }
+    Ok(())
+}
+
+impl GaitConfig {
+    pub fn load(path: &Path) -> Result<GaitConfig, GaitError> {
+        let s = std::fs::read_to_string(path).map_err(|source| GaitError::Io { path: path.into(), source })?;
+        GaitConfig::from_toml_str(&s)
+    }
+
+    pub fn from_toml_str(s: &str) -> Result<GaitConfig, GaitError> {
+        let c: GaitConfig = toml::from_str(s).map_err(|e| GaitError::Parse { message: e.to_string() })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Range checks of each value on its own; what needs the robot model (reach, servo speed, ZMP inside the feet) is
+    /// checked when a [`crate::GaitGenerator`] is built.
+    pub fn validate(&self) -> Result<(), GaitError> {
+        let w = &self.walk;
+        if w.steps == 0 || w.steps > 1000 {
+            return Err(GaitError::Invalid {
+                key: "walk.steps",
+                value: w.steps as f64,
+                reason: "must be 1..=1000".into(),
+            });
+        }
+        check("walk.step_length", w.step_length, (-0.2..=0.2).contains(&w.step_length), "must be within ±0.2 m")?;
+        check("walk.step_width", w.step_width, (0.0..=0.3).contains(&w.step_width), "must be within 0..=0.3 m")?;
+        check("walk.period", w.period, (0.05..=5.0).contains(&w.period), "must be within 0.05..=5 s")?;
+        check(
+            "walk.double_support_ratio",
+            w.double_support_ratio,
+            (0.05..=0.8).contains(&w.double_support_ratio),
+            "must be within 0.05..=0.8",
+        )?;
+        check("walk.step_height", w.step_height, (0.0..=0.1).contains(&w.step_height), "must be within 0..=0.1 m")?;
+        check("walk.start_duration", w.start_duration, (0.2..=10.0).contains(&w.start_duration), "must be 0.2..=10 s")?;
+        check("walk.stop_duration", w.stop_duration, (0.2..=10.0).contains(&w.stop_duration), "must be 0.2..=10 s")?;
+        let b = &self.body;
+        check("body.pelvis_height", b.pelvis_height, b.pelvis_height > 0.05, "must be above 0.05 m")?;
+        check("body.arm_swing", b.arm_swing, b.arm_swing.abs() <= 20.0, "must be within ±20 rad/m")?;
+        check("body.shoulder_roll", b.shoulder_roll, b.shoulder_roll.abs() <= 1.5, "must be within ±1.5 rad")?;
+        check("body.elbow", b.elbow, b.elbow.abs() <= 2.2, "must be within ±2.2 rad")?;
+        check("body.head_pan", b.head_pan, b.head_pan.abs() <= 1.5, "must be within ±1.5 rad")?;
+        check("body.head_tilt", b.head_tilt, b.head_tilt.abs() <= 1.0, "must be within ±1 rad")?;
+        let p = &self.preview;
+        check(
+            "preview.control_rate_hz",
+            p.control_rate_hz,
+            (10.0..=1000.0).contains(&p.control_rate_hz),
+            "must be 10..=1000 Hz",
+        )?;
+        check("preview.horizon", p.horizon, (0.1..=5.0).contains(&p.horizon), "must be 0.1..=5 s")?;
+        check("preview.qe", p.qe, p.qe > 0.0, "must be positive")?;
+        check("preview.r", p.r, p.r > 0.0, "must be positive")?;
+        check("preview.zmp_offset_x", p.zmp_offset_x, p.zmp_offset_x.abs() <= 0.1, "must be within ±0.1 m")?;
+        check("preview.zmp_offset_y", p.zmp_offset_y, p.zmp_offset_y.abs() <= 0.1, "must be within ±0.1 m")?;
+        let s = self.baseline.sway_amplitude;
+        check("baseline.sway_amplitude", s, (0.0..=0.2).contains(&s), "must be within 0..=0.2 m")?;
+        let l = &self.limits;
+        check("limits.max_joint_speed", l.max_joint_speed, l.max_joint_speed > 0.0, "must be positive")?;
+        check(
+            "limits.min_zmp_ref_margin",
+            l.min_zmp_ref_margin,
+            (0.0..=0.05).contains(&l.min_zmp_ref_margin),
+            "must be within 0..=0.05 m",
+        )?;
+        Ok(())
+    }
+
+    /// Control period [s].
+    pub fn dt(&self) -> f64 {
+        1.0 / self.preview.control_rate_hz
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_config_loads() {
+        let c = GaitConfig::from_toml_str(DEFAULT_GAIT_TOML).unwrap();
+        assert_eq!(c.walk.gait, GaitKind::Preview);
+        assert!((c.dt() - 0.01).abs() < 1e-12);
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let bad = DEFAULT_GAIT_TOML.replace("period = 0.4 ", "period = -1.0 ");
+        let e = GaitConfig::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("walk.period"), "{e}");
+        let bad = DEFAULT_GAIT_TOML.replace("qe = 1.0", "qe = 0.0");
+        assert!(GaitConfig::from_toml_str(&bad).unwrap_err().to_string().contains("preview.qe"));
+        let bad = DEFAULT_GAIT_TOML.replace("[walk]", "[walk]\nbogus = 1");
+        assert!(matches!(GaitConfig::from_toml_str(&bad), Err(GaitError::Parse { .. })));
+    }
+}
