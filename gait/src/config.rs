@@ -36,6 +36,13 @@ pub struct WalkConfig {
     pub gait: GaitKind,
     pub steps: u32,
     pub step_length: f64,
+    /// Left foot's step length [m] where it differs from `step_length`: unequal lengths curve the walk (there is no
+    /// hip yaw). `None` takes `step_length`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_length_left: Option<f64>,
+    /// Right foot's step length [m]; as `step_length_left`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_length_right: Option<f64>,
     pub step_width: f64,
     pub period: f64,
     pub double_support_ratio: f64,
@@ -54,6 +61,47 @@ pub struct BodyConfig {
     pub elbow: f64,
     pub head_pan: f64,
     pub head_tilt: f64,
+    /// Head pan sweep about `head_pan` [rad]; 0 holds the head.
+    #[serde(default)]
+    pub head_pan_amplitude: f64,
+    /// Period of the head pan sweep [s].
+    #[serde(default = "default_head_pan_period")]
+    pub head_pan_period: f64,
+}
+
+fn default_head_pan_period() -> f64 {
+    4.0
+}
+
+impl WalkConfig {
+    /// Step lengths `[left, right]` [m]: how far each foot advances per step (its swings cover twice this, the first
+    /// once). The feet keep the body's heading whatever the lengths: the plan stays straight-footed.
+    pub fn step_lengths(&self) -> [f64; 2] {
+        [self.step_length_left.unwrap_or(self.step_length), self.step_length_right.unwrap_or(self.step_length)]
+    }
+}
+
+impl BodyConfig {
+    /// Head targets `(pan, tilt)` at walk time `t` [s] of a walk lasting `duration` [s]: held at `head_pan`/`head_tilt`,
+    /// or a pan sweep `head_pan + A·sin(2πt/T)·sin(πt/duration)` that starts and ends at `head_pan` at rest.
+    pub fn head_at(&self, t: f64, duration: f64) -> (f64, f64) {
+        if self.head_pan_amplitude == 0.0 || duration <= 0.0 {
+            return (self.head_pan, self.head_tilt);
+        }
+        let tau = std::f64::consts::TAU;
+        let s =
+            (tau * t / self.head_pan_period).sin() * (std::f64::consts::PI * t.clamp(0.0, duration) / duration).sin();
+        (self.head_pan + self.head_pan_amplitude * s, self.head_tilt)
+    }
+
+    /// Bound on the head pan speed of the sweep over a walk lasting `duration` [rad/s].
+    pub fn head_pan_peak_speed(&self, duration: f64) -> f64 {
+        let a = self.head_pan_amplitude.abs();
+        if a == 0.0 {
+            return 0.0;
+        }
+        a * (std::f64::consts::TAU / self.head_pan_period + std::f64::consts::PI / duration.max(1e-9))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -132,6 +180,27 @@ impl GaitConfig {
             });
         }
         check("walk.step_length", w.step_length, (-0.2..=0.2).contains(&w.step_length), "must be within ±0.2 m")?;
+        let [left, right] = w.step_lengths();
+        for (key, v) in [("walk.step_length_left", left), ("walk.step_length_right", right)] {
+            check(key, v, (-0.2..=0.2).contains(&v), "must be within ±0.2 m")?;
+        }
+        // Without hip yaw the robot cannot rotate on the spot: opposite step lengths (one foot forward, the other
+        // back) or one foot standing still while the other walks would be a turn in place, and are refused.
+        if left != right && left * right <= 0.0 {
+            let (key, value) = if right == 0.0 || left * right < 0.0 {
+                ("walk.step_length_right", right)
+            } else {
+                ("walk.step_length_left", left)
+            };
+            return Err(GaitError::Invalid {
+                key,
+                value,
+                reason: format!(
+                    "with the other foot at {} m this turns in place, which needs hip yaw the robot lacks: curves come only from unequal step lengths of the same sign",
+                    if key == "walk.step_length_right" { left } else { right }
+                ),
+            });
+        }
         check("walk.step_width", w.step_width, (0.0..=0.3).contains(&w.step_width), "must be within 0..=0.3 m")?;
         check("walk.period", w.period, (0.05..=5.0).contains(&w.period), "must be within 0.05..=5 s")?;
         check(
@@ -150,6 +219,10 @@ impl GaitConfig {
         check("body.elbow", b.elbow, b.elbow.abs() <= 2.2, "must be within ±2.2 rad")?;
         check("body.head_pan", b.head_pan, b.head_pan.abs() <= 1.5, "must be within ±1.5 rad")?;
         check("body.head_tilt", b.head_tilt, b.head_tilt.abs() <= 1.0, "must be within ±1 rad")?;
+        let a = b.head_pan_amplitude;
+        check("body.head_pan_amplitude", a, (0.0..=1.5).contains(&a), "must be within 0..=1.5 rad")?;
+        let tp = b.head_pan_period;
+        check("body.head_pan_period", tp, (0.2..=60.0).contains(&tp), "must be within 0.2..=60 s")?;
         let p = &self.preview;
         check(
             "preview.control_rate_hz",

@@ -127,6 +127,8 @@ impl GaitGenerator {
         let foot = foot_shape(model)?;
         check_reach(model, cfg)?;
         let plan = FootstepPlan::new(cfg, foot);
+        check_feet_apart(model, cfg, &plan)?;
+        check_head(model, cfg, plan.t_end)?;
         let dt = cfg.dt();
         let n_ticks = (plan.t_end / dt).ceil() as usize + 1;
         let masses: Vec<f64> = model.bodies().iter().map(|b| b.inertial.mass).collect();
@@ -134,7 +136,8 @@ impl GaitGenerator {
 
         // COM height of the crouch: the cart-table's z_c.
         let feet0 = plan.state(0.0).feet;
-        let (q0, _) = posture(model, cfg, &mut poses, &feet0, Vector2::new(0.0, 0.0), None)
+        let held = (cfg.body.head_pan, cfg.body.head_tilt);
+        let (q0, _) = posture(model, cfg, &mut poses, &feet0, Vector2::new(0.0, 0.0), held, None)
             .map_err(|source| GaitError::Ik { t: 0.0, source })?;
         let com0 = model.com(&q0);
         let zc = com0.z + cfg.body.pelvis_height;
@@ -290,7 +293,8 @@ impl GaitGenerator {
             [Vector3::new(tick.feet[0].x, tick.feet[0].y, 0.0), Vector3::new(tick.feet[1].x, tick.feet[1].y, 0.0)];
         let mid = (self.plan.foot_center(feet[0].xy()) + self.plan.foot_center(feet[1].xy())) / 2.0;
         let mut poses = self.model.new_poses();
-        let (q, _) = posture(&self.model, &self.cfg, &mut poses, &feet, mid, Some(&tick.q))
+        let head = (tick.q[Joint::HeadPan], tick.q[Joint::HeadTilt]);
+        let (q, _) = posture(&self.model, &self.cfg, &mut poses, &feet, mid, head, Some(&tick.q))
             .map_err(|source| GaitError::Ik { t: tick.t, source })?;
         Ok(q)
     }
@@ -369,7 +373,8 @@ impl GaitGenerator {
             }
         };
         let prev_q = self.hist[(slot + 2) % 3].q;
-        let (q, pelvis) = posture(&self.model, &self.cfg, &mut self.poses, &state.feet, com_ref, Some(&prev_q))
+        let head = self.cfg.body.head_at(t, self.plan.t_end);
+        let (q, pelvis) = posture(&self.model, &self.cfg, &mut self.poses, &state.feet, com_ref, head, Some(&prev_q))
             .map_err(|source| GaitError::Ik { t, source })?;
         let raw = &mut self.hist[slot];
         for (i, b) in self.model.bodies().iter().enumerate() {
@@ -416,6 +421,7 @@ fn posture(
     poses: &mut LinkPoses,
     feet: &[Vector3<f64>; 2],
     com_xy: Vector2<f64>,
+    head: (f64, f64),
     guess: Option<&JointVector>,
 ) -> Result<(JointVector, Vector3<f64>), KinematicsError> {
     let b = &cfg.body;
@@ -427,8 +433,8 @@ fn posture(
     q[Joint::RShoulderRoll] = -b.shoulder_roll;
     q[Joint::LElbow] = b.elbow;
     q[Joint::RElbow] = b.elbow;
-    q[Joint::HeadPan] = b.head_pan;
-    q[Joint::HeadTilt] = b.head_tilt;
+    q[Joint::HeadPan] = head.0;
+    q[Joint::HeadTilt] = head.1;
     // Start from the previous COM offset; each pass moves the pelvis by the COM error.
     model.fk_into(&q, poses);
     let mut offset = model.com_from_poses(poses).xy();
@@ -457,6 +463,86 @@ fn posture(
 
 /// A step longer than the legs reach at this pelvis height is refused before planning.
 fn check_reach(model: &RobotModel, cfg: &GaitConfig) -> Result<(), GaitError> {
+    let max = max_feet_apart(model, cfg)?;
+    if cfg.walk.step_length.abs() > max {
+        return Err(GaitError::StepTooLong {
+            step_length: cfg.walk.step_length,
+            max,
+            pelvis_height: cfg.body.pelvis_height,
+        });
+    }
+    Ok(())
+}
+
+/// Unequal step lengths make the feet drift apart fore-aft step by step; every double support of the plan must stay
+/// within the legs' reach. The error names the key of the longer foot's length.
+fn check_feet_apart(model: &RobotModel, cfg: &GaitConfig, plan: &FootstepPlan) -> Result<(), GaitError> {
+    let max = max_feet_apart(model, cfg)?;
+    let mut feet = plan.start_feet;
+    for (k, s) in plan.steps.iter().enumerate() {
+        feet[side_index(s.swing)] = s.to;
+        let apart = (feet[0].x - feet[1].x).abs();
+        if apart > max + 1e-12 {
+            let [left, right] = cfg.walk.step_lengths();
+            let (key, value) = if left.abs() >= right.abs() {
+                ("walk.step_length_left", left)
+            } else {
+                ("walk.step_length_right", right)
+            };
+            return Err(GaitError::Invalid {
+                key,
+                value,
+                reason: format!(
+                    "with step lengths {left} m (left) and {right} m (right) the feet are {apart:.3} m apart fore-aft after step {}, beyond the legs' reach of {max:.3} m at pelvis height {} m; use fewer steps or closer lengths",
+                    k + 1,
+                    cfg.body.pelvis_height
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The head's sweep must stay inside the head pan joint's limits and under the servo speed limit.
+fn check_head(model: &RobotModel, cfg: &GaitConfig, duration: f64) -> Result<(), GaitError> {
+    let b = &cfg.body;
+    for (joint, key, centre, amp) in [
+        (Joint::HeadPan, "body.head_pan_amplitude", b.head_pan, b.head_pan_amplitude),
+        (Joint::HeadTilt, "body.head_tilt", b.head_tilt, 0.0),
+    ] {
+        let info = model.joint(joint);
+        if centre - amp < info.lower || centre + amp > info.upper {
+            return Err(GaitError::Invalid {
+                key,
+                value: if amp != 0.0 { amp } else { centre },
+                reason: format!(
+                    "the head would reach {:.3}..{:.3} rad, outside the {} limits {:.3}..{:.3} rad",
+                    centre - amp,
+                    centre + amp,
+                    joint.name(),
+                    info.lower,
+                    info.upper
+                ),
+            });
+        }
+    }
+    let speed = b.head_pan_peak_speed(duration);
+    let limit = cfg.limits.max_joint_speed;
+    if speed > limit {
+        return Err(GaitError::Invalid {
+            key: "body.head_pan_period",
+            value: b.head_pan_period,
+            reason: format!(
+                "a sweep of ±{} rad this fast turns the head at up to {speed:.2} rad/s, over the {limit} rad/s servo limit (limits.max_joint_speed)",
+                b.head_pan_amplitude
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// How far apart fore-aft the feet may be in double support at this pelvis height [m].
+fn max_feet_apart(model: &RobotModel, cfg: &GaitConfig) -> Result<f64, GaitError> {
     let (_, reach) = model.leg_reach(Side::Left).map_err(|source| GaitError::Ik { t: 0.0, source })?;
     let hip = model.t_base_hip(Side::Left).translation.vector;
     let straight = model.leg_fk(Side::Left, &[0.0; 5]).translation.vector;
@@ -473,15 +559,7 @@ fn check_reach(model: &RobotModel, cfg: &GaitConfig) -> Result<(), GaitError> {
         });
     }
     // In double support the feet are a step apart and the pelvis between them; keep 10 % for the COM's lead.
-    let max = 2.0 * spare.sqrt() * 0.9;
-    if cfg.walk.step_length.abs() > max {
-        return Err(GaitError::StepTooLong {
-            step_length: cfg.walk.step_length,
-            max,
-            pelvis_height: cfg.body.pelvis_height,
-        });
-    }
-    Ok(())
+    Ok(2.0 * spare.sqrt() * 0.9)
 }
 
 #[cfg(test)]

@@ -1,4 +1,5 @@
-//! Walking gait for the 18-DOF humanoid. This crate owns the footstep planner (straight walks: no hip yaw), the ZMP
+//! Walking gait for the 18-DOF humanoid. This crate owns the footstep planner (no hip yaw: the feet keep the body's heading; curves only from unequal left and right step
+//! lengths), the ZMP
 //! reference through the support polygons, ZMP preview control on the cart-table model (Kajita 2003: state
 //! `[c, ċ, c̈]`, jerk input, integral servo, gains from the DARE solved by iteration), swing-foot trajectories (the
 //! humanoid paper's sinusoid and a quintic), lateral sway, the paper's own gait (§4.2, Eq. 29) as a baseline, the

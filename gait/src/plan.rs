@@ -3,6 +3,12 @@
 //! Footholds are sole-frame origins on the floor in the walk's start frame (x forward, y left). There is no hip yaw,
 //! so the feet keep their heading: the plan walks straight, forward or backward. The first support foot is the
 //! left one; the last step closes the feet side by side.
+//!
+//! Curves come only from unequal step lengths (`walk.step_length_left/right`): each foot advances by its own length
+//! per step, so in the plan the two feet simply advance by different amounts and stay parallel to the body — the plan
+//! itself is straight-footed and has no heading. On the real robot the asymmetry (and the slip it causes) turns the
+//! heading; the plan does not model that. Turning in place is impossible by construction (no foot ever rotates) and
+//! refused in the config (opposite lengths, or one foot standing still).
 
 use kinematics::Side;
 use nalgebra::{Vector2, Vector3};
@@ -91,6 +97,7 @@ impl FootstepPlan {
     pub fn new(cfg: &GaitConfig, foot: FootShape) -> FootstepPlan {
         let w = &cfg.walk;
         let half_width = w.step_width / 2.0;
+        let lengths = w.step_lengths();
         let start_feet = [Vector2::new(0.0, half_width), Vector2::new(0.0, -half_width)];
         let mut feet = start_feet;
         let ss = (1.0 - w.double_support_ratio) * w.period;
@@ -101,8 +108,10 @@ impl FootstepPlan {
             let swing = if k % 2 == 0 { Side::Right } else { Side::Left };
             let si = side_index(swing);
             let last = k + 1 == w.steps as usize;
-            // The last step closes the feet; the others land one step length ahead of the previous foothold.
-            let x = if last { feet[side_index(swing.other())].x } else { (k + 1) as f64 * w.step_length };
+            // The last step closes the feet; the others advance the swing foot by twice its step length (the first
+            // swing once), so with equal lengths each foot lands one step length ahead of the other.
+            let advance = if k == 0 { lengths[si] } else { 2.0 * lengths[si] };
+            let x = if last { feet[side_index(swing.other())].x } else { feet[si].x + advance };
             let to = Vector2::new(x, feet[si].y);
             steps.push(Footstep { swing, from: feet[si], to, t_lift: t, t_land: t + ss, t_end: t + ss + ds });
             feet[si] = to;

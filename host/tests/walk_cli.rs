@@ -41,6 +41,10 @@ fn refuses_bad_walks_with_a_clear_error() {
         (vec!["walk", "--sim", "--period", "0.12"], "walk.period"),
         (vec!["walk", "--sim", "--period=-1"], "walk.period"),
         (vec!["walk", "--sim", "--steps", "0"], "walk.steps"),
+        (vec!["walk", "--sim", "--step-length-left", "0.03", "--step-length-right", "-0.03"], "walk.step_length_right"),
+        (vec!["walk", "--sim", "--step-length-left", "0.03", "--step-length-right", "0"], "turns in place"),
+        (vec!["walk", "--sim", "--head-pan-amplitude", "1.0", "--head-pan-period", "0.5"], "body.head_pan_period"),
+        (vec!["walk", "--sim", "--head-pan", "0.8", "--head-pan-amplitude", "1.0"], "body.head_pan_amplitude"),
     ] {
         let (ok, out, err) = run(&args);
         assert!(!ok, "{args:?} should fail: {out}");
@@ -69,4 +73,61 @@ fn ctrl_c_stops_at_the_next_double_support_and_settles() {
     let v: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
     assert_eq!(v["stopped_early"], true, "{v}");
     assert!(v["steps"].as_u64().unwrap() < 20, "{v}");
+}
+
+/// The `--mcap` log of a short walk, read by an independent reader: the Python `mcap` library with
+/// `mcap-ros2-support` decoding every CDR message against its `ros2msg` schema.
+#[test]
+fn the_mcap_log_decodes_in_the_python_reader() {
+    let Some(py) = humanoid_tests::python_with(&["mcap", "mcap_ros2"]) else { return };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mcap = dir.path().join("run.mcap");
+    let mcap_s = mcap.to_string_lossy().into_owned();
+    let (ok, out, err) =
+        run(&["walk", "--sim", "--steps", "2", "--crouch-time", "1", "--json", "--mcap", mcap_s.as_str()]);
+    assert!(ok, "stdout {out}\nstderr {err}");
+    let script = r#"
+import json, sys
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+counts, encodings, checks = {}, set(), {'names': set(), 'com_z_min': 1e9, 'tf_sizes': set(), 'zmp_z': set()}
+with open(sys.argv[1], 'rb') as f:
+    reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+    summary = reader.get_summary()
+    total = sum(summary.statistics.channel_message_counts.values())
+    for schema, channel, message, msg in reader.iter_decoded_messages():
+        t = channel.topic
+        counts[t] = counts.get(t, 0) + 1
+        encodings.add((schema.encoding, channel.message_encoding))
+        if t in ('/joint_states', '/joint_targets'):
+            checks['names'].add(len(msg.name) * 1000 + len(msg.position))
+        elif t == '/gait/com':
+            checks['com_z_min'] = min(checks['com_z_min'], msg.pose.position.z)
+        elif t in ('/gait/zmp', '/gait/zmp_ref'):
+            checks['zmp_z'].add(msg.pose.position.z)
+        elif t == '/tf':
+            checks['tf_sizes'].add(len(msg.transforms))
+print(json.dumps({'total': total, 'counts': counts, 'encodings': sorted(encodings),
+                  'names': sorted(checks['names']), 'com_z_min': checks['com_z_min'],
+                  'tf_sizes': sorted(checks['tf_sizes']), 'zmp_z': sorted(checks['zmp_z'])}))
+"#;
+    let got = humanoid_tests::run_python(&py, script, &[mcap_s.as_str()]);
+    let v: serde_json::Value = serde_json::from_str(got.trim()).expect("the reader's JSON");
+    let count = |t: &str| v["counts"][t].as_u64().unwrap_or(0);
+    let decoded: u64 = v["counts"].as_object().unwrap().values().map(|c| c.as_u64().unwrap()).sum();
+    assert_eq!(decoded, v["total"].as_u64().unwrap(), "every message decodes: {v}");
+    assert_eq!(v["encodings"], serde_json::json!([["ros2msg", "cdr"]]), "{v}");
+    // Two steps: 1 s start, 2 × 0.4 s, 1.5 s stop at 100 Hz ≈ 330 gait ticks, plus the crouch ramps.
+    let gait = count("/gait/com");
+    assert!((250..=1000).contains(&gait), "{v}");
+    for t in ["/gait/zmp", "/gait/zmp_ref", "/tf"] {
+        assert_eq!(count(t), gait, "{t}: {v}");
+    }
+    let targets = count("/joint_targets");
+    assert!(targets > gait, "targets include the crouch: {v}");
+    assert!(count("/joint_states") * 10 >= targets * 9, "measured nearly every tick: {v}");
+    assert_eq!(v["names"], serde_json::json!([18018]), "18 names and positions: {v}");
+    assert!(v["com_z_min"].as_f64().unwrap() > 0.1, "{v}");
+    assert_eq!(v["tf_sizes"], serde_json::json!([3]), "{v}");
+    assert_eq!(v["zmp_z"], serde_json::json!([0.0]), "{v}");
 }

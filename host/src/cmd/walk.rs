@@ -67,6 +67,9 @@ pub struct WalkArgs {
     /// Control rate [Hz].
     #[arg(long)]
     pub rate: Option<f64>,
+    /// Curves (unequal step lengths) and the head: boxed, to keep the CLI's command enum small.
+    #[command(flatten)]
+    pub shape: Box<ShapeArgs>,
     /// Time for the slow moves into and out of the crouch [s] (at least long enough for 0.5 rad/s).
     #[arg(long, default_value_t = 2.0)]
     pub crouch_time: f64,
@@ -79,6 +82,29 @@ pub struct WalkArgs {
     /// Draw the ZMP against the support polygons and the COM, from above and over time, as a PNG.
     #[arg(long, value_name = "walk.png")]
     pub plot: Option<PathBuf>,
+}
+
+/// `humanoid walk` flags for curves and the head.
+#[derive(Debug, clap::Args)]
+pub struct ShapeArgs {
+    /// Left foot's own step length [m]: unequal lengths curve the walk (no hip yaw; the feet stay parallel).
+    #[arg(long, allow_hyphen_values = true)]
+    pub step_length_left: Option<f64>,
+    /// Right foot's own step length [m].
+    #[arg(long, allow_hyphen_values = true)]
+    pub step_length_right: Option<f64>,
+    /// Head pan held during the walk [rad].
+    #[arg(long, allow_hyphen_values = true)]
+    pub head_pan: Option<f64>,
+    /// Head tilt held during the walk [rad] (> 0 looks down).
+    #[arg(long, allow_hyphen_values = true)]
+    pub head_tilt: Option<f64>,
+    /// Sweep the head pan by this much about --head-pan [rad]; 0 holds it.
+    #[arg(long)]
+    pub head_pan_amplitude: Option<f64>,
+    /// Period of the head pan sweep [s].
+    #[arg(long)]
+    pub head_pan_period: Option<f64>,
 }
 
 /// Time for the control loop: the wall clock on the robot and in the (real-time) simulator.
@@ -140,6 +166,13 @@ fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
     if let Some(v) = a.step_length {
         w.step_length = v;
     }
+    let shape = &a.shape;
+    if shape.step_length_left.is_some() {
+        w.step_length_left = shape.step_length_left;
+    }
+    if shape.step_length_right.is_some() {
+        w.step_length_right = shape.step_length_right;
+    }
     if let Some(v) = a.step_width {
         w.step_width = v;
     }
@@ -166,6 +199,17 @@ fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
     }
     if let Some(r) = a.rate {
         c.preview.control_rate_hz = r;
+    }
+    let b = &mut c.body;
+    for (flag, field) in [
+        (shape.head_pan, &mut b.head_pan),
+        (shape.head_tilt, &mut b.head_tilt),
+        (shape.head_pan_amplitude, &mut b.head_pan_amplitude),
+        (shape.head_pan_period, &mut b.head_pan_period),
+    ] {
+        if let Some(v) = flag {
+            *field = v;
+        }
     }
     c.validate()?;
     Ok(c)
