@@ -110,6 +110,11 @@ pub(crate) struct Exchange {
     earliest: Option<(Instant, Duration)>,
     accepted: u32,
     anomaly: bool,
+    echo_seen: bool,
+    distinct_answer: bool,
+    identical_taken: Option<usize>,
+    /// Whether this bus's adapter echoes requests, once known.
+    pub adapter_echoes: Option<bool>,
     pub echoes: u64,
     pub stray: u64,
     pub corrupt: u64,
@@ -133,6 +138,10 @@ impl Exchange {
             earliest: None,
             accepted: 0,
             anomaly: false,
+            echo_seen: false,
+            distinct_answer: false,
+            identical_taken: None,
+            adapter_echoes: None,
             echoes: 0,
             stray: 0,
             corrupt: 0,
@@ -178,9 +187,34 @@ impl Exchange {
             while let Some(ev) = self.decoder.next() {
                 match ev {
                     Ok(frame) => {
+                        // A PING answered with only the voltage bit is byte for byte the PING itself: an identical
+                        // frame is an adapter echo only while no answer could have come yet (or, with the wire check
+                        // off, until a second identical one shows the first was the echo).
                         if frame.is_echo_of(&self.request) {
-                            self.echoes += 1;
-                            continue;
+                            let too_early = self.earliest.is_some_and(|(first, per)| now < first + per);
+                            let echo = too_early
+                                || match self.adapter_echoes {
+                                    // Learned from earlier traffic: an echoing adapter echoes first, once.
+                                    Some(true) => !self.echo_seen,
+                                    Some(false) => false,
+                                    None => self.earliest.is_none() && !self.echo_seen,
+                                };
+                            if echo {
+                                self.echoes += 1;
+                                self.echo_seen = true;
+                                continue;
+                            }
+                            // Taken as the answer; a different answer after it shows it was the echo after all.
+                            self.identical_taken = self.slot(frame.id);
+                        } else if let Some(slot) = self.slot(frame.id) {
+                            self.distinct_answer = true;
+                            if self.identical_taken == Some(slot) && frame.params.len() == self.expect.params {
+                                self.identical_taken = None;
+                                self.echoes += 1;
+                                self.echo_seen = true;
+                                self.settled[slot] = false;
+                                self.accepted = self.accepted.saturating_sub(1);
+                            }
                         }
                         let Some(slot) = self.slot(frame.id) else {
                             self.stray += 1;
@@ -243,6 +277,16 @@ impl Exchange {
         }
     }
 
+    /// What this transaction taught about the adapter: it echoes (an echo, then a different answer), or it does not
+    /// (a different answer and no echo).
+    pub fn learned_echo(&self) -> Option<bool> {
+        match (self.echo_seen, self.distinct_answer) {
+            (true, true) => Some(true),
+            (false, true) => Some(false),
+            _ => None,
+        }
+    }
+
     /// Every expected servo has a well-formed answer.
     pub fn complete(&self) -> bool {
         self.settled.iter().all(|&s| s)
@@ -291,6 +335,8 @@ pub struct Bus<T: Transport> {
     dirty: bool,
     /// When the bytes of the last unanswered request have left the wire (the adapter queues them).
     wire_free_at: Instant,
+    /// Whether the adapter echoes requests, learned from traffic.
+    adapter_echoes: Option<bool>,
     buf: Vec<u8>,
 }
 
@@ -302,6 +348,7 @@ impl<T: Transport> Bus<T> {
             stats: BusStats::default(),
             dirty: false,
             wire_free_at: Instant::now(),
+            adapter_echoes: None,
             buf: vec![0; 1024],
         }
     }
@@ -364,6 +411,7 @@ impl<T: Transport> Bus<T> {
         self.transport.discard_input().map_err(|e| self.io(e))?;
         let baud = self.transport.baud();
         let mut ex = Exchange::new(request, expect);
+        ex.adapter_echoes = self.adapter_echoes;
         // Bytes of an earlier request that expects no reply may still be on the wire ahead of ours.
         let t0 = Instant::now().max(self.wire_free_at);
         self.transport.write_all(ex.request()).map_err(|e| self.io(e))?;
@@ -385,6 +433,9 @@ impl<T: Transport> Bus<T> {
         self.stats.echoes += ex.echoes;
         self.stats.stray += ex.stray;
         self.stats.corrupt += ex.corrupt;
+        if let Some(e) = ex.learned_echo() {
+            self.adapter_echoes = Some(e);
+        }
         let (results, dirty) = ex.finish(deadline.saturating_duration_since(t0));
         self.stats.timeouts +=
             results.iter().filter(|(_, r)| matches!(r, Err(ServoError::Timeout { .. }))).count() as u64;

@@ -31,6 +31,8 @@ pub mod ops;
 pub mod tokio_bus;
 #[cfg(feature = "std")]
 pub mod transport;
+#[cfg(feature = "vendor-sdk")]
+pub mod vendor;
 
 #[cfg(feature = "std")]
 pub use bus::{Bus, BusConfig, BusStats, ServoBus, ServoResult};

@@ -391,7 +391,13 @@ fn run_on_bus(bus: &mut dyn ServoBus, conn: &Connection, cmd: &ServoCommand) -> 
             let mut hits = Vec::new();
             let contiguous = ids.windows(2).all(|w| w[1] == w[0] + 1);
             for &b in &bauds {
-                bus.set_baud(b)?;
+                match bus.set_baud(b) {
+                    Err(e @ ServoError::Unsupported { .. }) => {
+                        eprintln!("skipping {b} baud: {e}");
+                        continue;
+                    }
+                    r => r?,
+                }
                 if contiguous {
                     hits.extend(bus.scan(lo..=hi, &mut |_| {})?);
                 } else {
