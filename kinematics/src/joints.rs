@@ -215,6 +215,11 @@ impl JointVector {
         }
     }
 
+    /// The point a fraction `s` of the way from `self` to `to` (0 gives `self`, 1 gives `to`), joint by joint.
+    pub fn lerp(&self, to: &JointVector, s: f64) -> JointVector {
+        JointVector(std::array::from_fn(|i| self.0[i] + (to.0[i] - self.0[i]) * s))
+    }
+
     /// The underlying array.
     pub fn as_array(&self) -> &[f64; NUM_JOINTS] {
         &self.0

@@ -33,6 +33,14 @@ pub struct BusConfig {
     pub enforce_wire_time: bool,
 }
 
+impl BusConfig {
+    /// How long the line must stay silent after a failed transaction before late replies are taken to be over: one
+    /// reply's return delay and bytes, plus latency and margin.
+    pub fn quiet_window(&self, baud: u32) -> Duration {
+        self.return_delay + wire_time(packet_len(8), baud) + self.latency + self.margin
+    }
+}
+
 impl Default for BusConfig {
     fn default() -> Self {
         Self {
@@ -384,8 +392,7 @@ impl<T: Transport> Bus<T> {
     /// Reads and drops whatever late servos still send, until the line has been quiet for one reply's worth of time
     /// (bounded, so a babbling device cannot hang the bus).
     fn drain(&mut self) -> Result<(), ServoError> {
-        let baud = self.transport.baud();
-        let quiet = self.cfg.return_delay + wire_time(packet_len(8), baud) + self.cfg.latency + self.cfg.margin;
+        let quiet = self.cfg.quiet_window(self.transport.baud());
         let give_up = Instant::now() + quiet * 16;
         loop {
             let deadline = (Instant::now() + quiet).min(give_up);

@@ -289,29 +289,8 @@ pub trait ServoOps: ServoBus {
     /// One SYNC_WRITE of goal positions (with speed and acceleration when every goal has them). Every goal is checked
     /// before anything is sent.
     fn sync_write_goals(&mut self, goals: &[Goal]) -> Result<(), ServoError> {
-        let with_speed = goals.iter().all(|g| g.speed.is_some());
-        let with_acc = with_speed && goals.iter().all(|g| g.acceleration.is_some());
-        let mut data: Vec<[u8; 7]> = Vec::with_capacity(goals.len());
-        for g in goals {
-            check_id(g.id)?;
-            let val = |r: &Register, v: i64| r.encode(v).map_err(|source| ServoError::Value { id: g.id, source });
-            let p = val(&reg::GOAL_POSITION, g.position as i64)?;
-            let s = val(&reg::GOAL_SPEED, g.speed.unwrap_or(0) as i64)?;
-            let a = val(&reg::ACCELERATION, g.acceleration.unwrap_or(0) as i64)?;
-            let (p, s) = (p.as_slice(), s.as_slice());
-            // Layout from 0x29: acceleration, goal position (2), goal time (2, 0 = unused), goal speed (2).
-            data.push([a.as_slice()[0], p[0], p[1], 0, 0, s[0], s[1]]);
-        }
-        let (addr, range) = if with_acc {
-            (reg::ACCELERATION.addr, 0..7)
-        } else if with_speed {
-            (reg::GOAL_POSITION.addr, 1..7)
-        } else {
-            (reg::GOAL_POSITION.addr, 1..3)
-        };
-        let len = range.len() as u8;
-        let entries: Vec<(u8, &[u8])> = goals.iter().zip(&data).map(|(g, d)| (g.id, &d[range.clone()])).collect();
-        self.sync_write(addr, len, &entries)
+        let packet = GoalPacket::encode(goals)?;
+        self.sync_write(packet.addr, packet.len(), &packet.entries())
     }
 
     /// One SYNC_READ of present state; a result per servo, in the order asked.
@@ -321,7 +300,48 @@ pub trait ServoOps: ServoBus {
     }
 }
 
-fn decode_state(id: u8, r: ServoResult) -> Result<ServoState, ServoError> {
+/// The checked bytes of one goal SYNC_WRITE, shared by the blocking and the async driver.
+pub(crate) struct GoalPacket {
+    pub addr: u8,
+    range: std::ops::Range<usize>,
+    data: Vec<(u8, [u8; 7])>,
+}
+
+impl GoalPacket {
+    pub fn encode(goals: &[Goal]) -> Result<Self, ServoError> {
+        let with_speed = goals.iter().all(|g| g.speed.is_some());
+        let with_acc = with_speed && goals.iter().all(|g| g.acceleration.is_some());
+        let mut data = Vec::with_capacity(goals.len());
+        for g in goals {
+            check_id(g.id)?;
+            let val = |r: &Register, v: i64| r.encode(v).map_err(|source| ServoError::Value { id: g.id, source });
+            let p = val(&reg::GOAL_POSITION, g.position as i64)?;
+            let s = val(&reg::GOAL_SPEED, g.speed.unwrap_or(0) as i64)?;
+            let a = val(&reg::ACCELERATION, g.acceleration.unwrap_or(0) as i64)?;
+            let (p, s) = (p.as_slice(), s.as_slice());
+            // Layout from 0x29: acceleration, goal position (2), goal time (2, 0 = unused), goal speed (2).
+            data.push((g.id, [a.as_slice()[0], p[0], p[1], 0, 0, s[0], s[1]]));
+        }
+        let (addr, range) = if with_acc {
+            (reg::ACCELERATION.addr, 0..7)
+        } else if with_speed {
+            (reg::GOAL_POSITION.addr, 1..7)
+        } else {
+            (reg::GOAL_POSITION.addr, 1..3)
+        };
+        Ok(Self { addr, range, data })
+    }
+
+    pub fn len(&self) -> u8 {
+        self.range.len() as u8
+    }
+
+    pub fn entries(&self) -> Vec<(u8, &[u8])> {
+        self.data.iter().map(|(id, d)| (*id, &d[self.range.clone()])).collect()
+    }
+}
+
+pub(crate) fn decode_state(id: u8, r: ServoResult) -> Result<ServoState, ServoError> {
     let data = r?;
     ServoState::decode(&data).ok_or_else(|| ServoError::Protocol {
         id,

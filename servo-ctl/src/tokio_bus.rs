@@ -8,7 +8,7 @@ use tokio::time::Instant;
 
 use crate::bus::{BusConfig, BusStats, Exchange, Expect, ServoResult};
 use crate::error::ServoError;
-use crate::ops::{Goal, ServoState, StateFields};
+use crate::ops::{Goal, GoalPacket, StateFields, decode_state};
 use crate::protocol::{self, PacketBuf};
 use crate::status::StatusBits;
 use crate::table::reg;
@@ -69,7 +69,7 @@ impl<S: AsyncRead + AsyncWrite + Unpin> AsyncBus<S> {
         if self.dirty {
             // A late reply of the last transaction must not be read as this one's.
             // Drain until the line is quiet for one reply's time (bounded).
-            let quiet = self.cfg.return_delay + wire_time(16, self.baud) + self.cfg.latency + self.cfg.margin;
+            let quiet = self.cfg.quiet_window(self.baud);
             let give_up = Instant::now() + quiet * 16;
             while Instant::now() < give_up && self.read_until((Instant::now() + quiet).min(give_up)).await? > 0 {}
             self.dirty = false;
@@ -137,17 +137,10 @@ impl<S: AsyncRead + AsyncWrite + Unpin> AsyncBus<S> {
         self.transact(req, Expect { op: "SYNC_READ", ids: ids.to_vec(), params: len as usize }).await
     }
 
-    /// Goal positions of the control cycle (position only; checked before sending).
-    pub async fn sync_write_positions(&mut self, goals: &[Goal]) -> Result<(), ServoError> {
-        let mut data = Vec::with_capacity(goals.len());
-        for g in goals {
-            let b = reg::GOAL_POSITION
-                .encode(g.position as i64)
-                .map_err(|source| ServoError::Value { id: g.id, source })?;
-            data.push((g.id, [b.as_slice()[0], b.as_slice()[1]]));
-        }
-        let entries: Vec<(u8, &[u8])> = data.iter().map(|(id, d)| (*id, &d[..])).collect();
-        self.sync_write(reg::GOAL_POSITION.addr, 2, &entries).await
+    /// Goals of the control cycle, encoded and checked exactly as [`crate::ServoOps::sync_write_goals`] does.
+    pub async fn sync_write_goals(&mut self, goals: &[Goal]) -> Result<(), ServoError> {
+        let packet = GoalPacket::encode(goals)?;
+        self.sync_write(packet.addr, packet.len(), &packet.entries()).await
     }
 
     pub async fn sync_read_state(
@@ -156,20 +149,7 @@ impl<S: AsyncRead + AsyncWrite + Unpin> AsyncBus<S> {
         fields: StateFields,
     ) -> Result<crate::ops::StateResults, ServoError> {
         let r = self.sync_read(reg::PRESENT_POSITION.addr, fields.len(), ids).await?;
-        Ok(r.into_iter()
-            .map(|(id, r)| {
-                (
-                    id,
-                    r.and_then(|d| {
-                        ServoState::decode(&d).ok_or(ServoError::Protocol {
-                            id,
-                            op: "SYNC_READ",
-                            detail: "short state".into(),
-                        })
-                    }),
-                )
-            })
-            .collect())
+        Ok(r.into_iter().map(|(id, r)| (id, decode_state(id, r))).collect())
     }
 
     /// The deadline budget of a sync read of `n` servos, for callers that schedule around the bus.

@@ -55,11 +55,7 @@ fn walk_on(bus: &mut Bus<SimTransport>, m: &RobotModel, cfg: &GaitConfig) -> Res
     let n = 150;
     for k in 1..=n {
         let s = k as f64 / n as f64;
-        let s = s * s * (3.0 - 2.0 * s);
-        let mut q = JointVector::ZERO;
-        for j in Joint::ALL {
-            q[j] = from[j] + (to[j] - from[j]) * s;
-        }
+        let q = from.lerp(&to, s * s * (3.0 - 2.0 * s));
         pace(&mut next);
         cycle(bus, m, &q);
     }

@@ -327,7 +327,7 @@ fn async_bus_over_a_pty_with_tokio_serial() {
         assert_eq!(bus.ping(7).await.unwrap(), StatusBits::empty());
         assert!(matches!(bus.ping(99).await, Err(ServoError::Timeout { id: 99, .. })));
         let goals: Vec<Goal> = IDS.iter().map(|&id| Goal::position(id, 2100)).collect();
-        bus.sync_write_positions(&goals).await.unwrap();
+        bus.sync_write_goals(&goals).await.unwrap();
         tokio::time::sleep(Duration::from_millis(300)).await;
         let s = bus.sync_read_state(&IDS, StateFields::Motion).await.unwrap();
         for (id, r) in s {

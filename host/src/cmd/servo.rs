@@ -566,20 +566,26 @@ fn monitor(
             bus.sync_write_goals(&goals)?;
         }
         let states = bus.sync_read_state(&found, StateFields::Full)?;
+        // One reading per servo for both outputs: the state if its bytes arrived (a fault still carries them), and
+        // its status.
+        let readings: Vec<(u8, Option<servo_ctl::ServoState>, String)> = states
+            .iter()
+            .map(|(id, r)| match r {
+                Ok(s) => (*id, Some(*s), "ok".to_string()),
+                Err(ServoError::Fault { bits, data, .. }) => {
+                    (*id, servo_ctl::ServoState::decode(data), bits.to_string())
+                }
+                Err(e) => (*id, None, e.to_string()),
+            })
+            .collect();
         if json {
-            let rows: Vec<_> = states
+            let rows: Vec<_> = readings
                 .iter()
-                .map(|(id, r)| match r {
-                    Ok(s) => serde_json::json!({"id": id, "position": s.position, "position_rad": s.position_rad(),
+                .map(|(id, s, status)| match s {
+                    Some(s) => serde_json::json!({"id": id, "position": s.position, "position_rad": s.position_rad(),
                         "speed_rad_s": s.speed_rad_s(), "load": s.load_fraction(), "voltage_v": s.voltage_v(),
-                        "temperature_c": s.temperature_c(), "errors": "ok"}),
-                    Err(ServoError::Fault { bits, data, .. }) => {
-                        let s = servo_ctl::ServoState::decode(data).unwrap_or_default();
-                        serde_json::json!({"id": id, "position": s.position, "position_rad": s.position_rad(),
-                            "speed_rad_s": s.speed_rad_s(), "load": s.load_fraction(), "voltage_v": s.voltage_v(),
-                            "temperature_c": s.temperature_c(), "errors": bits.to_string()})
-                    }
-                    Err(e) => serde_json::json!({"id": id, "error": e.to_string()}),
+                        "temperature_c": s.temperature_c(), "errors": status}),
+                    None => serde_json::json!({"id": id, "error": status}),
                 })
                 .collect();
             writeln!(stdout, "{}", serde_json::json!({"t": t, "servos": rows}))?;
@@ -593,14 +599,7 @@ fn monitor(
                 "{:>3} {:>6} {:>8} {:>9} {:>7} {:>6} {:>6}  status",
                 "id", "pos", "deg", "rad/s", "load%", "V", "°C"
             )?;
-            for (id, r) in &states {
-                let (s, status) = match r {
-                    Ok(s) => (Some(*s), "ok".to_string()),
-                    Err(ServoError::Fault { bits, data, .. }) => {
-                        (servo_ctl::ServoState::decode(data), bits.to_string())
-                    }
-                    Err(e) => (None, e.to_string()),
-                };
+            for (id, s, status) in &readings {
                 match s {
                     Some(s) => writeln!(
                         stdout,

@@ -293,11 +293,7 @@ impl Loop<'_> {
         let n = (time / self.dt).ceil().max(1.0) as usize;
         for k in 1..=n {
             let s = k as f64 / n as f64;
-            let s = s * s * (3.0 - 2.0 * s);
-            let mut q = JointVector::ZERO;
-            for j in Joint::ALL {
-                q[j] = from[j] + (to[j] - from[j]) * s;
-            }
+            let q = from.lerp(to, s * s * (3.0 - 2.0 * s));
             self.tick(&q, None)?;
         }
         Ok(())
