@@ -24,6 +24,14 @@ enum Command {
     Sim(cmd::sim::SimArgs),
     /// Walk: the ZMP gait against the simulated servos (--sim) or the robot (--port).
     Walk(cmd::walk::WalkArgs),
+    /// Odometry and mapping from a recording: LiDAR-inertial odometry, the Gaussian splatting map.
+    Slam(cmd::slam::SlamArgs),
+    /// Sensor calibration: targetless LiDAR-camera extrinsics.
+    Calib(cmd::calib::CalibArgs),
+    /// The robot's runtime: servo loop, estimators, ROS 2, MCAP log, safety — on the robot or the simulator.
+    Run(cmd::run::RunArgs),
+    /// Re-run the estimators from a run's MCAP log.
+    Replay(cmd::replay::ReplayArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -44,6 +52,10 @@ fn main() -> std::process::ExitCode {
         Command::Model(a) => cmd::model::run(a),
         Command::Sim(a) => cmd::sim::run(a),
         Command::Walk(a) => cmd::walk::run(a),
+        Command::Slam(a) => cmd::slam::run(a),
+        Command::Calib(a) => cmd::calib::run(a),
+        Command::Run(a) => cmd::run::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,1 @@
+//! Targetless LiDAR-camera calibration, and the online monitor that recalibrates after impacts.

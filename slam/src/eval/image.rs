@@ -1,0 +1,1 @@
+//! Image metrics: PSNR and SSIM (scikit-image conventions).

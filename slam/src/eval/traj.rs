@@ -1,0 +1,1 @@
+//! Trajectory metrics: ATE after SE(3) Umeyama alignment, RPE, TUM-format trajectories.
