@@ -52,7 +52,7 @@ mod model;
 #[cfg(test)]
 mod tests;
 
-pub use model::{JointModel, ParamsError, RotorJoint, ServoParams};
+pub use model::{JointModel, MotorDrive, ParamsError, RotorJoint, ServoParams};
 
 use model::{Profile, clampf, thermal_step};
 use servo_ctl::protocol::{MAX_ID, MAX_PARAMS};
@@ -301,6 +301,12 @@ impl VirtualServo {
     /// Winding current of the last control period [A].
     pub fn motor_current(&self) -> f64 {
         self.current
+    }
+
+    /// Re-reads the present_* registers, status and moving flag from the joint: a rigid-body simulator calls this
+    /// after its step has moved the shaft, so a read between control periods sees the shaft where it now is.
+    pub fn sync_from_joint(&mut self) {
+        self.refresh();
     }
 
     /// The raw encoder reading 0..4095.
@@ -604,8 +610,7 @@ impl VirtualServo {
             self.profile = None;
         }
         let mode = self.get(reg::OPERATING_MODE);
-        let v = self.joint.velocity();
-        let current = match self.mem[addr(reg::TORQUE_ENABLE)] {
+        let drive = match self.mem[addr(reg::TORQUE_ENABLE)] {
             1 => {
                 let duty = match mode {
                     1 => self.speed_duty(dt),
@@ -625,16 +630,16 @@ impl VirtualServo {
                 }
                 let volts_ratio = if p.nominal_voltage > 0.0 { self.supply / p.nominal_voltage } else { 1.0 };
                 let i_max = (frac * p.stall_torque * volts_ratio / kt).max(0.0);
-                clampf((self.supply * duty - kt * v) / r, -i_max, i_max)
+                MotorDrive::Driven { volts: self.supply * duty, i_max }
             }
             // Damped: the H-bridge shorts the winding, so only the back-EMF current flows (braking −kt²/R·q̇).
-            2 => -kt * v / r,
-            _ => 0.0,
+            2 => MotorDrive::Shorted,
+            _ => MotorDrive::Open,
         };
+        let current = self.joint.drive(&drive, kt, r, dt);
         let current = if current.is_finite() { current } else { 0.0 };
         self.current = current;
         self.torque = kt * current;
-        self.joint.step(self.torque, dt);
         self.temperature = thermal_step(self.temperature, current * current * r, &self.params, dt);
         if !self.temperature.is_finite() {
             self.temperature = self.params.ambient_temperature;

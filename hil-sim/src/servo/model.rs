@@ -143,10 +143,44 @@ impl ServoParams {
     }
 }
 
-/// The seam for the physics issue: what the motor drives. Default: the servo's own rotor + a light link ([`RotorJoint`]).
+/// What the H-bridge does to the winding for one control period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MotorDrive {
+    /// Torque off: the bridge is open, no current flows.
+    Open,
+    /// Damped: the winding is shorted, only the back-EMF current flows (braking −kt²/R·q̇).
+    Shorted,
+    /// Driven at `volts` (supply × duty), the current limited to ±`i_max` [A] (the torque limit).
+    Driven { volts: f64, i_max: f64 },
+}
+
+impl MotorDrive {
+    /// The winding current [A] at shaft velocity `v` [rad/s] for a motor of torque constant `kt` and resistance `r`:
+    /// `i = (V − kt·q̇)/R`, clipped to the limit, so the torque `kt·i = kt·V/R − kt²/R·q̇`. Non-finite: 0.
+    pub fn current(&self, kt: f64, r: f64, v: f64) -> f64 {
+        let i = match *self {
+            MotorDrive::Open => 0.0,
+            MotorDrive::Shorted => -kt * v / r,
+            MotorDrive::Driven { volts, i_max } => clampf((volts - kt * v) / r, -i_max, i_max),
+        };
+        if i.is_finite() { i } else { 0.0 }
+    }
+}
+
+/// The seam for the physics: what the motor drives. Default: the servo's own rotor + a light link ([`RotorJoint`]).
 pub trait JointModel: Send {
     /// Advance by dt under motor torque tau_motor [N·m]; external torque and friction are the model's business.
     fn step(&mut self, tau_motor: f64, dt: f64);
+    /// One control period under the bridge state `drive` of a motor with torque constant `kt` [N·m/A] and winding
+    /// resistance `r` [Ω]; returns the winding current [A] the period ran with. The default evaluates the current at
+    /// the present velocity and integrates [`JointModel::step`] under `kt·i` (explicit). A rigid-body simulator
+    /// overrides it to apply the back-EMF term implicitly inside its own step, and then reports the current it
+    /// computed there (`hil_sim::physics`).
+    fn drive(&mut self, drive: &MotorDrive, kt: f64, r: f64, dt: f64) -> f64 {
+        let i = drive.current(kt, r, self.velocity());
+        self.step(kt * i, dt);
+        i
+    }
     /// Output shaft angle [rad], 0 at raw encoder 0, continuous over turns.
     fn angle(&self) -> f64;
     /// Output shaft velocity [rad/s].

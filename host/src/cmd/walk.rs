@@ -16,7 +16,26 @@ use gait::{GaitConfig, GaitGenerator, GaitKind, GaitTick, Support, SwingProfile}
 use kinematics::{Joint, JointVector, RobotModel};
 use servo_ctl::{Goal, ServoBus, ServoOps, StateFields};
 
-use crate::cmd::servo::{Connection, open_bus};
+use hil_sim::SimBusConfig;
+use hil_sim::physics::{self, PhysicsConfig, PhysicsRobot, PhysicsTransport, SharedRobot};
+use servo_ctl::Bus;
+
+use crate::cmd::servo::{Connection, OpenBus, open_bus};
+
+/// The bus a walk runs on: the one the connection flags name, or the physics robot's.
+enum HeldBus {
+    Open(OpenBus),
+    Physics(Box<Bus<PhysicsTransport>>),
+}
+
+impl HeldBus {
+    fn bus_mut(&mut self) -> &mut dyn ServoBus {
+        match self {
+            HeldBus::Open(o) => o.bus.as_mut(),
+            HeldBus::Physics(b) => b.as_mut(),
+        }
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum GaitArg {
@@ -82,7 +101,61 @@ pub struct WalkArgs {
     /// Draw the ZMP against the support polygons and the COM, from above and over time, as a PNG.
     #[arg(long, value_name = "walk.png")]
     pub plot: Option<PathBuf>,
+    /// Physics in the loop (with --sim): the servos drive a rigid-body robot (rapier3d) that can fall.
+    #[command(flatten)]
+    pub physics: Box<PhysicsArgs>,
 }
+
+/// `humanoid walk --sim --physics` flags.
+#[derive(Debug, clap::Args)]
+pub struct PhysicsArgs {
+    /// Run the gait against the simulated robot's physics: the servos move rigid links on a floor, in simulated
+    /// time (as fast as the CPU allows), and the summary says whether it walked or fell.
+    #[arg(long, requires = "sim")]
+    pub physics: bool,
+    /// Physics parameters (default: the shipped config/physics.toml).
+    #[arg(long, requires = "physics")]
+    pub physics_config: Option<PathBuf>,
+    /// IMU gyro feedback to the ankles and hips.
+    #[arg(long, value_enum, default_value_t = OnOff::On, requires = "physics")]
+    pub balance: OnOff,
+    /// Ankle-pitch correction per pitch rate [rad per rad/s].
+    #[arg(long, default_value_t = BALANCE_ANKLE_PITCH, allow_hyphen_values = true, requires = "physics")]
+    pub balance_ankle_pitch: f64,
+    /// Ankle-roll correction per roll rate [rad per rad/s].
+    #[arg(long, default_value_t = BALANCE_ANKLE_ROLL, allow_hyphen_values = true, requires = "physics")]
+    pub balance_ankle_roll: f64,
+    /// Hip-pitch correction per pitch rate [rad per rad/s].
+    #[arg(long, default_value_t = BALANCE_HIP_PITCH, allow_hyphen_values = true, requires = "physics")]
+    pub balance_hip_pitch: f64,
+    /// Hip-roll correction per roll rate [rad per rad/s].
+    #[arg(long, default_value_t = BALANCE_HIP_ROLL, allow_hyphen_values = true, requires = "physics")]
+    pub balance_hip_roll: f64,
+    /// A push on the torso during the walk: `IMPULSE@T` (lateral, +y = to the left, in N·s, delivered over 0.1 s,
+    /// T seconds after the walk starts), e.g. `0.5@3`.
+    #[arg(long, value_name = "N·s@s", allow_hyphen_values = true, requires = "physics")]
+    pub push: Option<String>,
+    /// Add the timing figures (`wall_s`, `real_time_factor`) — they are always in the physics summary; this flag
+    /// only says the run is a benchmark (no MCAP or plot is written even if asked).
+    #[arg(long, requires = "physics")]
+    pub bench: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OnOff {
+    On,
+    Off,
+}
+
+/// Gyro feedback gains (rad of joint correction per rad/s of body rate), measured on the physics walk (README).
+const BALANCE_ANKLE_PITCH: f64 = 0.0;
+const BALANCE_ANKLE_ROLL: f64 = 0.0;
+const BALANCE_HIP_PITCH: f64 = 0.0;
+const BALANCE_HIP_ROLL: f64 = 0.0;
+/// Low-pass time constant of the gyro feedback [s].
+const BALANCE_FILTER_S: f64 = 0.02;
+/// How long a `--push` lasts [s].
+const PUSH_DURATION_S: f64 = 0.1;
 
 /// `humanoid walk` flags for curves and the head.
 #[derive(Debug, clap::Args)]
@@ -127,12 +200,75 @@ impl Clock for WallClock {
     }
 }
 
+/// The physics robot's simulated time: sleeping steps the physics.
+struct SimClock(SharedRobot);
+
+impl Clock for SimClock {
+    fn now(&self) -> Duration {
+        Duration::from_nanos(physics::lock(&self.0).time_ns())
+    }
+    fn sleep_until(&self, t: Duration) {
+        physics::lock(&self.0).advance_to(t.as_nanos() as u64);
+    }
+}
+
+/// What the physics run adds to each tick: the truth, and the IMU's samples since the last tick.
+struct Truth {
+    t_world_base: nalgebra::Isometry3<f64>,
+    v_world: nalgebra::Vector3<f64>,
+    w_world: nalgebra::Vector3<f64>,
+}
+
+/// Gyro feedback: the IMU's body rates, low-passed, turned into ankle and hip corrections.
+struct Balance {
+    gains: [f64; 4],
+    rate: nalgebra::Vector3<f64>,
+}
+
+impl Balance {
+    /// Corrections for the targets from the IMU samples of the last tick.
+    fn correct(&mut self, q: &mut JointVector, imu: &[msgs::ImuSample], dt: f64) {
+        if imu.is_empty() {
+            return;
+        }
+        let mean = imu.iter().map(|s| s.angular_velocity).sum::<nalgebra::Vector3<f64>>() / imu.len() as f64;
+        let a = dt / (BALANCE_FILTER_S + dt);
+        self.rate += (mean - self.rate) * a;
+        let (roll, pitch) = (self.rate.x, self.rate.y);
+        let [ap, ar, hp, hr] = self.gains;
+        for (ankle_p, ankle_r, hip_p, hip_r) in [
+            (Joint::LAnklePitch, Joint::LAnkleRoll, Joint::LHipPitch, Joint::LHipRoll),
+            (Joint::RAnklePitch, Joint::RAnkleRoll, Joint::RHipPitch, Joint::RHipRoll),
+        ] {
+            q[ankle_p] += ap * pitch;
+            q[ankle_r] += ar * roll;
+            q[hip_p] += hp * pitch;
+            q[hip_r] += hr * roll;
+        }
+    }
+}
+
+/// The physics side of a walk: the robot, feedback, the push, and what was recorded.
+struct PhysicsRun {
+    robot: SharedRobot,
+    balance: Option<Balance>,
+    push: Option<(f64, f64)>,
+    push_done: bool,
+    walk_t0: Option<f64>,
+    imu_log: Vec<msgs::ImuSample>,
+    peak_tilt: f64,
+    fell_at: Option<f64>,
+    max_load: f64,
+    max_temp: f64,
+}
+
 /// What one tick recorded (kept in memory; the MCAP file is written after the run, outside the loop).
 struct Record {
     t: f64,
     target: JointVector,
     measured: Option<JointVector>,
     gait: Option<GaitTick>,
+    truth: Option<Truth>,
 }
 
 #[derive(Debug, Default, serde::Serialize)]
@@ -152,6 +288,32 @@ struct Summary {
     ticks_late: usize,
     read_errors: usize,
     stopped_early: bool,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    physics: Option<PhysicsSummary>,
+}
+
+/// What `--physics` adds to the summary.
+#[derive(Debug, Default, serde::Serialize)]
+struct PhysicsSummary {
+    /// Pelvis travel over the floor from the first to the last walk tick [m].
+    distance_m: f64,
+    speed_mps: f64,
+    /// Pelvis yaw change over the walk [deg].
+    heading_drift_deg: f64,
+    /// Largest torso tilt from upright [deg], over the whole run.
+    peak_tilt_deg: f64,
+    fell: bool,
+    /// Simulated time of the fall [s after the start], when it fell.
+    fell_at_s: Option<f64>,
+    /// Largest |present load| of any servo, as a fraction of its rated stall torque.
+    max_servo_load: f64,
+    max_servo_temp_c: f64,
+    balance: bool,
+    pushed: bool,
+    /// Wall-clock time of the whole run and simulated seconds per wall second.
+    wall_s: f64,
+    real_time_factor: f64,
+    physics_dt_s: f64,
 }
 
 fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
@@ -224,8 +386,9 @@ struct Loop<'a> {
     bus: &'a mut dyn ServoBus,
     model: &'a RobotModel,
     ids: Vec<u8>,
-    clock: WallClock,
+    clock: Box<dyn Clock>,
     dt: f64,
+    physics: Option<PhysicsRun>,
     /// Deadline of the next tick.
     next: Duration,
     ticks_late: usize,
@@ -252,6 +415,40 @@ impl Loop<'_> {
     fn tick(&mut self, target: &JointVector, gait: Option<GaitTick>) -> Result<()> {
         self.clock.sleep_until(self.next);
         let t = self.clock.now().as_secs_f64();
+        let mut corrected = *target;
+        let mut truth = None;
+        if let Some(ph) = &mut self.physics {
+            let mut r = physics::lock(&ph.robot);
+            let imu = r.take_imu();
+            if let Some(b) = &mut ph.balance
+                && gait.is_some()
+            {
+                b.correct(&mut corrected, &imu, self.dt);
+                corrected = self.model.clamp_to_limits(&corrected);
+            }
+            ph.imu_log.extend(imu);
+            if gait.is_some() && ph.walk_t0.is_none() {
+                ph.walk_t0 = Some(t);
+            }
+            if let (Some((impulse, at)), Some(t0)) = (ph.push, ph.walk_t0)
+                && !ph.push_done
+                && t - t0 >= at
+            {
+                r.push(&nalgebra::Vector3::new(0.0, impulse / PUSH_DURATION_S, 0.0), PUSH_DURATION_S);
+                ph.push_done = true;
+            }
+            let (v, w) = r.base_velocity();
+            let (tilt, fallen) = (r.tilt(), r.fallen());
+            ph.peak_tilt = ph.peak_tilt.max(tilt);
+            if fallen && ph.fell_at.is_none() {
+                ph.fell_at = Some(t);
+            }
+            let (load, temp) = r.servo_extremes();
+            ph.max_load = ph.max_load.max(load);
+            ph.max_temp = ph.max_temp.max(temp);
+            truth = Some(Truth { t_world_base: r.t_world_base(), v_world: v, w_world: w });
+        }
+        let target = &corrected;
         let steps = self.model.angles_to_steps(target).context("targets to servo steps")?;
         let goals: Vec<Goal> = self.ids.iter().zip(steps).map(|(&id, s)| Goal::position(id, s as i32)).collect();
         self.bus.sync_write_goals(&goals).context("writing goals")?;
@@ -273,7 +470,7 @@ impl Loop<'_> {
             }
         }
         self.last_target = Some(*target);
-        self.records.push(Record { t, target: *target, measured: complete.then_some(measured), gait });
+        self.records.push(Record { t, target: *target, measured: complete.then_some(measured), gait, truth });
         let step = Duration::from_secs_f64(self.dt);
         self.next += step;
         let now = self.clock.now();
@@ -329,12 +526,24 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         // configured with 0, and so is its twin.
         conn.return_delay_us = Some(0);
     }
-    let mut open = open_bus(&conn)?;
+    let wall0 = Instant::now();
+    let (mut open, physics) = if args.physics.physics {
+        let run = physics_run(args, &model, &initial)?;
+        let bus = Bus::new(PhysicsTransport::new(run.robot.clone()), PhysicsTransport::bus_config());
+        (HeldBus::Physics(Box::new(bus)), Some(run))
+    } else {
+        (HeldBus::Open(open_bus(&conn)?), None)
+    };
+    let clock: Box<dyn Clock> = match &physics {
+        Some(run) => Box::new(SimClock(run.robot.clone())),
+        None => Box::new(WallClock(Instant::now())),
+    };
     let mut lp = Loop {
-        bus: open.bus.as_mut(),
+        bus: open.bus_mut(),
         model: &model,
         ids: servo_ids(&model),
-        clock: WallClock(Instant::now()),
+        clock,
+        physics,
         dt: walker.dt(),
         next: Duration::ZERO,
         ticks_late: 0,
@@ -362,6 +571,11 @@ pub fn run(args: &WalkArgs) -> Result<()> {
             stopped_early = true;
             break;
         }
+        if lp.physics.as_ref().is_some_and(|p| p.fell_at.is_some()) {
+            // Fallen: the walk is over; a second of lying there shows where it ended.
+            stopped_early = true;
+            break;
+        }
     }
     let walk_s = (lp.clock.now() - t_walk).as_secs_f64();
     let walk_to = lp.records.len();
@@ -370,15 +584,28 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         lp.ramp(&last.q, &settle, if stopped_early { 1.0 } else { 0.5 }, slow)?;
     }
 
-    let summary = summarize(&lp, walk_from..walk_to, &cfg, check.as_ref(), walk_s, stopped_early, walker.plan());
+    let mut summary = summarize(&lp, walk_from..walk_to, &cfg, check.as_ref(), walk_s, stopped_early, walker.plan());
+    let imu_log = lp.physics.as_mut().map(|p| std::mem::take(&mut p.imu_log)).unwrap_or_default();
+    if let Some(ph) = &lp.physics {
+        summary.physics =
+            Some(physics_summary(ph, &lp.records[walk_from..walk_to], walk_s, wall0.elapsed().as_secs_f64()));
+    }
     let records = std::mem::take(&mut lp.records);
     drop(lp);
     drop(open);
-    if let Some(path) = &args.mcap {
-        write_mcap(path, &model, &records).with_context(|| format!("writing {}", path.display()))?;
+    let bench = args.physics.bench;
+    if let Some(path) = args.mcap.as_ref().filter(|_| !bench) {
+        write_mcap(path, &model, &records, &imu_log).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("log: {}", path.display());
     }
-    if let Some(path) = &args.plot {
+    if let Some(path) = args.plot.as_ref().filter(|_| !bench) {
         write_plot(path, &walker, &records).with_context(|| format!("drawing {}", path.display()))?;
+        eprintln!("plot: {}", path.display());
+    }
+    if let Some(p) = &summary.physics
+        && p.fell
+    {
+        eprintln!("the robot FELL at t = {:.2} s (peak tilt {:.1}°)", p.fell_at_s.unwrap_or(0.0), p.peak_tilt_deg);
     }
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
@@ -386,6 +613,96 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     }
     Ok(())
+}
+
+/// Parses `--push IMPULSE@T`.
+fn parse_push(s: &str) -> Result<(f64, f64)> {
+    let (a, b) = s.split_once('@').with_context(|| format!("--push {s}: expected IMPULSE@T, e.g. 0.5@3"))?;
+    let impulse: f64 = a.trim().parse().with_context(|| format!("--push {s}: impulse `{a}` is not a number"))?;
+    let at: f64 = b.trim().parse().with_context(|| format!("--push {s}: time `{b}` is not a number"))?;
+    if !(impulse.is_finite() && impulse.abs() <= 20.0) {
+        bail!("--push {s}: impulse {impulse} N·s is outside ±20");
+    }
+    if !(at.is_finite() && at >= 0.0) {
+        bail!("--push {s}: time {at} s must be >= 0");
+    }
+    Ok((impulse, at))
+}
+
+/// The physics robot for `--physics`, standing in the walk's crouch (so the walk starts from rest on the floor).
+fn physics_run(args: &WalkArgs, model: &RobotModel, initial: &JointVector) -> Result<PhysicsRun> {
+    let pa = &args.physics;
+    let cfg = match &pa.physics_config {
+        Some(p) => PhysicsConfig::load(p)?,
+        None => {
+            let shipped = workspace_config("physics.toml");
+            if shipped.exists() { PhysicsConfig::load(&shipped)? } else { PhysicsConfig::default() }
+        }
+    };
+    let sensors = workspace_config("sensors.toml");
+    let imu = if sensors.exists() {
+        hil_sim::sensors::SensorsConfig::load(&sensors)?.imu
+    } else {
+        hil_sim::sensors::config::ImuConfig::default()
+    };
+    let gains = [pa.balance_ankle_pitch, pa.balance_ankle_roll, pa.balance_hip_pitch, pa.balance_hip_roll];
+    if gains.iter().any(|g| !(g.is_finite() && g.abs() <= 1.0)) {
+        bail!("--balance-* gains {gains:?}: each must lie within ±1 rad per rad/s");
+    }
+    let push = pa.push.as_deref().map(parse_push).transpose()?;
+    let bus_cfg = SimBusConfig { servos: 18, baud: args.conn.baud, return_delay_us: Some(0), pacing: true };
+    let robot = PhysicsRobot::new(model, &cfg, &bus_cfg, &imu, initial)?.shared();
+    Ok(PhysicsRun {
+        robot,
+        balance: (pa.balance == OnOff::On).then(|| Balance { gains, rate: nalgebra::Vector3::zeros() }),
+        push,
+        push_done: false,
+        walk_t0: None,
+        imu_log: Vec::new(),
+        peak_tilt: 0.0,
+        fell_at: None,
+        max_load: 0.0,
+        max_temp: f64::NEG_INFINITY,
+    })
+}
+
+/// A shipped config file: `config/NAME` of the workspace this binary was built in.
+fn workspace_config(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("config").join(name)
+}
+
+fn physics_summary(ph: &PhysicsRun, walk: &[Record], walk_s: f64, wall_s: f64) -> PhysicsSummary {
+    let truths: Vec<&Truth> = walk.iter().filter_map(|r| r.truth.as_ref()).collect();
+    let (distance, heading) = match (truths.first(), truths.last()) {
+        (Some(a), Some(b)) => {
+            let d = b.t_world_base.translation.vector - a.t_world_base.translation.vector;
+            let yaw = |t: &Truth| {
+                let x = t.t_world_base.rotation * nalgebra::Vector3::x();
+                x.y.atan2(x.x)
+            };
+            let dyaw =
+                (yaw(b) - yaw(a) + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+            (d.xy().norm(), dyaw.to_degrees())
+        }
+        _ => (0.0, 0.0),
+    };
+    let r = physics::lock(&ph.robot);
+    let sim_s = r.time();
+    PhysicsSummary {
+        distance_m: distance,
+        speed_mps: if walk_s > 0.0 { distance / walk_s } else { 0.0 },
+        heading_drift_deg: heading,
+        peak_tilt_deg: ph.peak_tilt.to_degrees(),
+        fell: ph.fell_at.is_some() || r.fallen(),
+        fell_at_s: ph.fell_at,
+        max_servo_load: ph.max_load,
+        max_servo_temp_c: ph.max_temp,
+        balance: ph.balance.is_some(),
+        pushed: ph.push_done,
+        wall_s,
+        real_time_factor: if wall_s > 0.0 { sim_s / wall_s } else { 0.0 },
+        physics_dt_s: r.dt(),
+    }
 }
 
 fn summarize(
@@ -441,10 +758,11 @@ fn summarize(
         ticks_late: lp.ticks_late,
         read_errors: lp.read_errors,
         stopped_early,
+        physics: None,
     }
 }
 
-fn write_mcap(path: &std::path::Path, model: &RobotModel, records: &[Record]) -> Result<()> {
+fn write_mcap(path: &std::path::Path, model: &RobotModel, records: &[Record], imu: &[msgs::ImuSample]) -> Result<()> {
     use msgs::ros::geometry_msgs::{Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3};
     use msgs::ros::sensor_msgs::JointState;
     use msgs::ros::std_msgs::Header;
@@ -458,6 +776,12 @@ fn write_mcap(path: &std::path::Path, model: &RobotModel, records: &[Record]) ->
     let zmp = w.add_topic::<PoseStamped>("/gait/zmp", Qos::Reliable)?;
     let zmp_ref = w.add_topic::<PoseStamped>("/gait/zmp_ref", Qos::Reliable)?;
     let tf = w.add_topic::<TFMessage>("/tf", Qos::Reliable)?;
+    let physics = records.iter().any(|r| r.truth.is_some());
+    let imu_topic =
+        physics.then(|| w.add_topic::<msgs::ros::sensor_msgs::Imu>("/imu/data", Qos::Reliable)).transpose()?;
+    let odom_topic = physics
+        .then(|| w.add_topic::<msgs::ros::nav_msgs::Odometry>("/ground_truth/odom", Qos::Reliable))
+        .transpose()?;
     let names: Vec<String> = Joint::ALL.iter().map(|j| j.name().to_string()).collect();
     let t0 = records.first().map_or(0.0, |r| r.t);
     for r in records {
@@ -473,6 +797,18 @@ fn write_mcap(path: &std::path::Path, model: &RobotModel, records: &[Record]) ->
         w.write(joint_targets, stamp, &js(&r.target))?;
         if let Some(m) = &r.measured {
             w.write(joint_states, stamp, &js(m))?;
+        }
+        if let (Some(tr), Some(topic)) = (&r.truth, odom_topic) {
+            let inv = tr.t_world_base.rotation.inverse();
+            let odom = msgs::convert::odometry(
+                stamp,
+                "world",
+                "base",
+                &tr.t_world_base,
+                &(inv * tr.v_world),
+                &(inv * tr.w_world),
+            );
+            w.write(topic, stamp, &odom)?;
         }
         let Some(g) = &r.gait else { continue };
         let point = |x: f64, y: f64, z: f64| PoseStamped {
@@ -498,6 +834,15 @@ fn write_mcap(path: &std::path::Path, model: &RobotModel, records: &[Record]) ->
             transforms.push(ts);
         }
         w.write(tf, stamp, &TFMessage { transforms })?;
+    }
+    if let Some(topic) = imu_topic {
+        for sample in imu {
+            // The IMU runs on the simulation's clock from its start; the log's stamps start at the first tick.
+            let st = Stamp::from_secs_f64((sample.stamp.as_secs_f64() - t0).max(0.0));
+            let mut m = sample.clone();
+            m.stamp = st;
+            w.write(topic, st, &m.to_ros())?;
+        }
     }
     w.finish()?;
     Ok(())

@@ -1,0 +1,141 @@
+//! `config/physics.toml`: the rigid-body world, contacts, what counts as a fall, the IMU's seed.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::PhysicsError;
+
+/// The world: step, gravity, solver.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldConfig {
+    /// Physics step [s], 0.1–2 ms. The servos' firmware loop runs every min(dt, 1 ms); with a 2 ms step it runs
+    /// twice a step on the same shaft reading (cheaper, slightly less faithful).
+    pub dt: f64,
+    /// [m/s²], along −z.
+    pub gravity: f64,
+    /// Solver iterations a step (rapier's substeps: each re-solves the multibody's dynamics, the main cost).
+    pub solver_iterations: usize,
+    /// Gauss-Seidel passes over the contact and friction constraints in each solver iteration (cheap).
+    pub pgs_iterations: usize,
+    /// rapier's length unit [m]: the scale of its tolerances (allowed penetration ≈ 1e-3 × this).
+    pub length_unit: f64,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig { dt: 1e-3, gravity: 9.80665, solver_iterations: 1, pgs_iterations: 4, length_unit: 0.1 }
+    }
+}
+
+/// Contacts between the robot's boxes and the floor.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactConfig {
+    /// Coulomb friction coefficient (the same on robot and floor; MuJoCo's export uses 0.8 too).
+    pub friction: f64,
+    /// Bounciness of every contact.
+    pub restitution: f64,
+    /// Only the feet touch the floor (cheaper); otherwise every link's box does, so a fall lands on the torso.
+    pub feet_only: bool,
+}
+
+impl Default for ContactConfig {
+    fn default() -> Self {
+        ContactConfig { friction: 0.8, restitution: 0.0, feet_only: false }
+    }
+}
+
+/// When the robot has fallen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FallConfig {
+    /// Pelvis origin below this height above the floor [m] (it walks at ≈0.215 m).
+    pub min_pelvis_height: f64,
+    /// Torso tilt from upright above this [deg].
+    pub max_tilt_deg: f64,
+}
+
+impl Default for FallConfig {
+    fn default() -> Self {
+        FallConfig { min_pelvis_height: 0.14, max_tilt_deg: 30.0 }
+    }
+}
+
+/// The robot's start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StartConfig {
+    /// Gap between the lowest sole and the floor at t = 0 [m].
+    pub clearance: f64,
+}
+
+impl Default for StartConfig {
+    fn default() -> Self {
+        StartConfig { clearance: 0.0005 }
+    }
+}
+
+/// The whole physics configuration. `Default` is `config/physics.toml`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PhysicsConfig {
+    pub world: WorldConfig,
+    pub contact: ContactConfig,
+    pub fall: FallConfig,
+    pub start: StartConfig,
+    /// Seed of the IMU's noise and biases.
+    pub imu_seed: u64,
+}
+
+impl PhysicsConfig {
+    pub fn load(path: &Path) -> Result<PhysicsConfig, PhysicsError> {
+        let text = std::fs::read_to_string(path).map_err(|e| PhysicsError::Config {
+            path: path.display().to_string(),
+            key: String::new(),
+            reason: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<PhysicsConfig, PhysicsError> {
+        let cfg: PhysicsConfig = toml::from_str(text).map_err(|e| PhysicsError::Config {
+            path: path.display().to_string(),
+            key: String::new(),
+            reason: e.message().to_string(),
+        })?;
+        cfg.validate().map_err(|(key, reason)| PhysicsError::Config {
+            path: path.display().to_string(),
+            key: key.to_string(),
+            reason,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Every value checked; the error names the key.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        let range = |key: &'static str, v: f64, lo: f64, hi: f64| {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err((key, format!("{v} is outside {lo}..={hi}")))
+            }
+        };
+        range("world.dt", self.world.dt, 1e-4, 2e-3)?;
+        range("world.gravity", self.world.gravity, 0.0, 30.0)?;
+        range("world.length_unit", self.world.length_unit, 1e-3, 10.0)?;
+        if !(1..=100).contains(&self.world.solver_iterations) {
+            return Err(("world.solver_iterations", format!("{} is outside 1..=100", self.world.solver_iterations)));
+        }
+        if !(1..=100).contains(&self.world.pgs_iterations) {
+            return Err(("world.pgs_iterations", format!("{} is outside 1..=100", self.world.pgs_iterations)));
+        }
+        range("contact.friction", self.contact.friction, 0.0, 5.0)?;
+        range("contact.restitution", self.contact.restitution, 0.0, 1.0)?;
+        range("fall.min_pelvis_height", self.fall.min_pelvis_height, 0.0, 1.0)?;
+        range("fall.max_tilt_deg", self.fall.max_tilt_deg, 1.0, 90.0)?;
+        range("start.clearance", self.start.clearance, 0.0, 0.1)?;
+        Ok(())
+    }
+}

@@ -1,0 +1,81 @@
+use super::*;
+use crate::bus::SimBusConfig;
+use kinematics::{Joint, JointVector, default_model};
+use servo_ctl::{Bus, Goal, ServoOps, StateFields};
+
+fn crouch(theta: f64) -> JointVector {
+    let mut q = JointVector::ZERO;
+    for (h, k, a) in [
+        (Joint::LHipPitch, Joint::LKneePitch, Joint::LAnklePitch),
+        (Joint::RHipPitch, Joint::RKneePitch, Joint::RAnklePitch),
+    ] {
+        q[h] = -theta;
+        q[k] = 2.0 * theta;
+        q[a] = -theta;
+    }
+    q
+}
+
+fn robot(q0: &JointVector) -> (SharedRobot, Bus<PhysicsTransport>, RobotModel) {
+    let model = default_model().expect("model");
+    let bus_cfg = SimBusConfig { return_delay_us: Some(0), ..SimBusConfig::default() };
+    let r = PhysicsRobot::new(&model, &PhysicsConfig::default(), &bus_cfg, &ImuConfig::default(), q0)
+        .expect("robot")
+        .shared();
+    let bus = Bus::new(PhysicsTransport::new(r.clone()), PhysicsTransport::bus_config());
+    (r, bus, model)
+}
+
+fn hold(bus: &mut Bus<PhysicsTransport>, model: &RobotModel, q: &JointVector) {
+    let ids: Vec<u8> = Joint::ALL.iter().map(|j| model.joint(*j).servo_id).collect();
+    let steps = model.angles_to_steps(q).expect("steps");
+    let goals: Vec<Goal> = ids.iter().zip(steps).map(|(&id, s)| Goal::position(id, s as i32)).collect();
+    bus.sync_write_goals(&goals).expect("write");
+    let states = bus.sync_read_state(&ids, StateFields::Motion).expect("read");
+    for (id, s) in states {
+        s.unwrap_or_else(|e| panic!("servo {id}: {e}"));
+    }
+}
+
+#[test]
+fn built_multibody_matches_the_model_fk() {
+    let q0 = crouch(0.4);
+    let (r, _bus, model) = robot(&q0);
+    let r = lock(&r);
+    let q = r.joint_angles();
+    for j in Joint::ALL {
+        assert!((q[j] - q0[j]).abs() < 1e-5, "{}: {} vs {}", j.name(), q[j], q0[j]);
+    }
+    // Every link's rigid body sits where our FK puts it.
+    let poses = model.fk(&q0);
+    let t_wb = r.t_world_base();
+    let foot = model.frame_id("l_foot").unwrap();
+    let sole = t_wb * model.frame_pose(&poses, foot);
+    assert!(sole.translation.z.abs() < 1e-3, "sole at {}", sole.translation.z);
+}
+
+#[test]
+fn stands_in_a_crouch() {
+    let q0 = crouch(0.4);
+    let (r, mut bus, model) = robot(&q0);
+    let z0 = lock(&r).pelvis_height();
+    let t0 = std::time::Instant::now();
+    for k in 1..=300 {
+        hold(&mut bus, &model, &q0);
+        lock(&r).advance_to(k * 10_000_000);
+        if k % 50 == 0 {
+            let g = lock(&r);
+            eprintln!(
+                "t {:.2} z {:.4} tilt {:.2}° q {:?}",
+                g.time(),
+                g.pelvis_height(),
+                g.tilt().to_degrees(),
+                (g.joint_angles()[Joint::LKneePitch])
+            );
+        }
+    }
+    let g = lock(&r);
+    eprintln!("wall {:?} for {:.1} s; z0 {z0}", t0.elapsed(), g.time());
+    assert!(!g.fallen());
+    assert!((g.pelvis_height() - z0).abs() < 0.02);
+}
