@@ -8,6 +8,7 @@
 //! - [`imu`]: the IMU (white noise and bias random walk).
 //! - [`motion`]: what moves the sensors ([`MotionSource`]) and the scripted humanoid-like walk.
 //! - [`recorder`]: one run to MCAP with the topics a real robot's log has, and the ground truth.
+//! - [`stream`]: LiDAR + IMU + truth only, in memory (no camera) or as a small MCAP, for odometry tests.
 //!
 //! Sensor mounts and the head chain come from the robot model (`kinematics`); data goes out as `msgs` types. This
 //! module must not know about servos, the bus or the algorithms that will consume its data. Everything random is
@@ -21,6 +22,7 @@ pub mod lidar;
 pub mod motion;
 pub mod raycast;
 pub mod recorder;
+pub mod stream;
 pub mod world;
 
 use std::path::PathBuf;
@@ -32,6 +34,7 @@ pub use lidar::Mid70;
 pub use motion::{ClosedPath, MotionSource, ScriptedMotion};
 pub use raycast::{Hit, Scene};
 pub use recorder::{RecordOptions, RecordStats, record};
+pub use stream::{LidarImuRun, generate_lidar_imu, write_lidar_imu_mcap};
 pub use world::World;
 
 /// Errors of the sensor simulation, naming the file, key or value at fault.

@@ -1,9 +1,315 @@
-//! (being built)
-use anyhow::Result;
+//! `humanoid slam odom`: the LiDAR-inertial odometry over a recording. Reads `/lidar/points`, `/imu/data`,
+//! `/tf_static` (the LiDAR and IMU mounts; the robot model otherwise) and, when present, `/ground_truth/odom`; writes
+//! `T_world_base` at each LiDAR frame's end as TUM, optionally `/odom` and `/tf` into an MCAP log and a per-frame
+//! timing CSV, and prints a summary (JSON with `--json`) with ATE/RPE against the ground truth.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use msgs::convert::odometry;
+use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
+use msgs::{
+    ImuSample, LidarFrame, McapReader, McapSummary, McapWriter, Qos, Stamp, StampedTransform, Trajectory, frames,
+};
+use nalgebra::Isometry3;
+use serde_json::json;
+use slam::eval::traj;
+use slam::lio::{Extrinsics, Lio, LioConfig, LioError};
+
+const TOPIC_LIDAR: &str = "/lidar/points";
+const TOPIC_IMU: &str = "/imu/data";
+const TOPIC_TF_STATIC: &str = "/tf_static";
+const TOPIC_TRUTH: &str = "/ground_truth/odom";
 
 #[derive(Debug, clap::Args)]
-pub struct OdomArgs {}
+pub struct OdomArgs {
+    /// The recording (MCAP, ROS 2 profile).
+    #[arg(long)]
+    bag: PathBuf,
+    /// Output trajectory, TUM format (`t x y z qx qy qz qw`).
+    #[arg(long)]
+    out: PathBuf,
+    /// Odometry parameters (default: config/lio.toml when it exists, else the built-in defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Robot model for the sensor mounts when the bag has no /tf_static.
+    #[arg(long, default_value = "config/robot.toml")]
+    robot: PathBuf,
+    /// Override `time_offset_s` of the config (IMU stamp − LiDAR stamp, seconds).
+    #[arg(long, allow_hyphen_values = true)]
+    time_offset: Option<f64>,
+    /// Record `/odom` (nav_msgs/Odometry) and `/tf` (odom → base) into this MCAP.
+    #[arg(long)]
+    log: Option<PathBuf>,
+    /// Per-frame timing log (CSV: stamp_s, ms, points, degenerate).
+    #[arg(long)]
+    timing: Option<PathBuf>,
+    /// Print one JSON object (and no progress bar).
+    #[arg(long)]
+    json: bool,
+}
 
-pub fn run(_args: &OdomArgs) -> Result<()> {
-    anyhow::bail!("not built yet")
+fn tmp_path(p: &Path) -> PathBuf {
+    let mut s = p.as_os_str().to_owned();
+    s.push(format!(".tmp{}", std::process::id()));
+    PathBuf::from(s)
+}
+
+struct Log {
+    path: PathBuf,
+    tmp: PathBuf,
+    w: McapWriter<std::io::BufWriter<std::fs::File>>,
+    odom: msgs::Topic<nav_msgs::Odometry>,
+    tf: msgs::Topic<tf2_msgs::TFMessage>,
+}
+
+fn load_config(args: &OdomArgs) -> Result<LioConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => LioConfig::load(p).with_context(|| format!("--config {}", p.display()))?,
+        None if Path::new("config/lio.toml").exists() => LioConfig::load(Path::new("config/lio.toml"))?,
+        None => LioConfig::default(),
+    };
+    if let Some(off) = args.time_offset {
+        cfg.time_offset_s = off;
+        cfg.validate().context("--time-offset")?;
+    }
+    Ok(cfg)
+}
+
+pub fn run(args: &OdomArgs) -> Result<()> {
+    let cfg = load_config(args)?;
+    let summary = McapSummary::read(&args.bag).with_context(|| format!("--bag {}", args.bag.display()))?;
+    let n_lidar = summary.topic(TOPIC_LIDAR).map_or(0, |t| t.message_count);
+    if n_lidar == 0 {
+        bail!("{}: no {TOPIC_LIDAR} messages", args.bag.display());
+    }
+    if summary.topic(TOPIC_IMU).is_none_or(|t| t.message_count == 0) {
+        bail!("{}: no {TOPIC_IMU} messages", args.bag.display());
+    }
+    let show = !args.json && std::io::stderr().is_terminal();
+    let bar = if show { ProgressBar::new(n_lidar) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames {msg} (ETA {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+
+    let mut log = match &args.log {
+        Some(path) => {
+            let tmp = tmp_path(path);
+            let mut w = McapWriter::create(&tmp).with_context(|| format!("--log {}", path.display()))?;
+            let odom = w.add_topic::<nav_msgs::Odometry>("/odom", Qos::Reliable)?;
+            let tf = w.add_topic::<tf2_msgs::TFMessage>("/tf", Qos::Reliable)?;
+            Some(Log { path: path.clone(), tmp, w, odom, tf })
+        }
+        None => None,
+    };
+
+    let (mut t_base_lidar, mut t_base_imu): (Option<Isometry3<f64>>, Option<Isometry3<f64>>) = (None, None);
+    let mut lio: Option<Lio> = None;
+    let mut extrinsics_source = "tf_static";
+    let mut truth = Trajectory::new(frames::WORLD, frames::BASE);
+    let mut est: Vec<(Stamp, Isometry3<f64>)> = Vec::new();
+    let mut timing: Vec<traj::FrameTiming> = Vec::new();
+    let mut skipped: Vec<serde_json::Value> = Vec::new();
+    let mut skip_reasons: BTreeMap<String, u64> = BTreeMap::new();
+    let (mut degenerate, mut initializing, mut bad_messages) = (0u64, 0u64, 0u64);
+
+    let reader = McapReader::open(&args.bag)?;
+    for msg in reader {
+        let msg = msg.with_context(|| format!("reading {}", args.bag.display()))?;
+        match msg.topic.as_str() {
+            TOPIC_TF_STATIC => {
+                let tf: tf2_msgs::TFMessage = msg.decode()?;
+                for t in &tf.transforms {
+                    let st = StampedTransform::from_ros(t);
+                    match (st.parent.as_str(), st.child.as_str()) {
+                        (frames::BASE, frames::LIDAR) => t_base_lidar = Some(st.transform),
+                        (frames::BASE, frames::IMU) => t_base_imu = Some(st.transform),
+                        _ => {}
+                    }
+                }
+            }
+            TOPIC_TRUTH => {
+                let o: nav_msgs::Odometry = msg.decode()?;
+                truth.push(msgs::convert::stamp_of(&o.header), msgs::convert::pose_from_ros(&o.pose.pose));
+            }
+            TOPIC_IMU | TOPIC_LIDAR => {
+                if lio.is_none() {
+                    let ext = match (t_base_imu, t_base_lidar) {
+                        (Some(i), Some(l)) => Extrinsics { t_base_imu: i, t_base_lidar: l },
+                        _ => {
+                            extrinsics_source = "robot model";
+                            let model = kinematics::RobotModel::load(&args.robot).with_context(|| {
+                                format!("no base→lidar/imu in /tf_static, and --robot {}", args.robot.display())
+                            })?;
+                            Extrinsics { t_base_imu: model.t_base_imu(), t_base_lidar: model.t_base_lidar() }
+                        }
+                    };
+                    lio = Some(Lio::new(cfg.clone(), ext)?);
+                }
+                let Some(l) = lio.as_mut() else { continue };
+                if msg.topic == TOPIC_IMU {
+                    match msg.decode::<sensor_msgs::Imu>() {
+                        Ok(m) => l.push_imu(&ImuSample::from_ros(&m)),
+                        Err(e) => {
+                            bad_messages += 1;
+                            tracing::warn!("{TOPIC_IMU} message {} undecodable: {e}", msg.sequence);
+                        }
+                    }
+                    continue;
+                }
+                bar.inc(1);
+                let frame = match msg.decode::<sensor_msgs::PointCloud2>().map(|c| LidarFrame::from_pointcloud2(&c)) {
+                    Ok(Ok(f)) => f,
+                    Ok(Err(e)) | Err(e) => {
+                        let reason = format!("undecodable PointCloud2: {e}");
+                        tracing::warn!("{TOPIC_LIDAR} message {}: {reason}", msg.sequence);
+                        skipped.push(json!({ "log_time": msg.log_time.to_string(), "reason": reason }));
+                        *skip_reasons.entry("undecodable".into()).or_default() += 1;
+                        continue;
+                    }
+                };
+                match l.push_lidar(&frame) {
+                    Ok(Some(o)) => {
+                        degenerate += u64::from(o.degenerate);
+                        est.push((o.stamp, o.t_world_base));
+                        timing.push(traj::FrameTiming {
+                            stamp: o.stamp,
+                            ms: o.ms_total,
+                            points: o.points_used,
+                            degenerate: o.degenerate,
+                        });
+                        if let Some(lg) = log.as_mut() {
+                            let r_inv = o.t_world_base.rotation.inverse();
+                            let mut od = odometry(
+                                o.stamp,
+                                frames::ODOM,
+                                frames::BASE,
+                                &o.t_world_base,
+                                &(r_inv * o.v_world),
+                                &nalgebra::Vector3::zeros(),
+                            );
+                            // ROS order is [x y z rx ry rz]; ours is [rotation, translation].
+                            for i in 0..6 {
+                                for j in 0..6 {
+                                    let (a, b) = ((i + 3) % 6, (j + 3) % 6);
+                                    od.pose.covariance[i * 6 + j] = o.pose_covariance[(a, b)];
+                                }
+                            }
+                            lg.w.write(lg.odom, o.stamp, &od)?;
+                            let tf = StampedTransform {
+                                stamp: o.stamp,
+                                parent: frames::ODOM.into(),
+                                child: frames::BASE.into(),
+                                transform: o.t_world_base,
+                            };
+                            lg.w.write(lg.tf, o.stamp, &tf2_msgs::TFMessage { transforms: vec![tf.to_ros()] })?;
+                        }
+                        if show && est.len().is_multiple_of(10) {
+                            let (med, _) = traj::timing_summary(&timing.iter().map(|t| t.ms).collect::<Vec<_>>());
+                            bar.set_message(format!("{med:.2} ms/frame"));
+                        }
+                    }
+                    Ok(None) => initializing += 1,
+                    Err(LioError::BadFrame { stamp, reason }) => {
+                        let kind = reason.split(':').next().unwrap_or("").split(" (").next().unwrap_or("").to_string();
+                        *skip_reasons.entry(short_reason(&reason, &kind)).or_default() += 1;
+                        skipped.push(json!({ "stamp": stamp.to_string(), "reason": reason }));
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            _ => {}
+        }
+    }
+    bar.finish_and_clear();
+
+    if est.is_empty() {
+        bail!("no odometry output: {initializing} frames while initializing, {} skipped", skipped.len());
+    }
+    traj::write_tum(&args.out, &est).with_context(|| format!("--out {}", args.out.display()))?;
+    if let Some(p) = &args.timing {
+        traj::write_atomic(p, traj::timing_csv(&timing).as_bytes())
+            .with_context(|| format!("--timing {}", p.display()))?;
+    }
+    if let Some(lg) = log {
+        lg.w.finish()?;
+        std::fs::rename(&lg.tmp, &lg.path).with_context(|| format!("--log {}", lg.path.display()))?;
+    }
+
+    let ms: Vec<f64> = timing.iter().map(|t| t.ms).collect();
+    let (median, p95) = traj::timing_summary(&ms);
+    let stats = lio.as_ref().map(|l| l.stats().clone()).unwrap_or_default();
+    let mut out = json!({
+        "bag": args.bag.display().to_string(),
+        "out": args.out.display().to_string(),
+        "frames": est.len(),
+        "frames_in_bag": n_lidar,
+        "frames_initializing": initializing,
+        "frames_skipped": skipped.len(),
+        "skipped": skipped,
+        "skip_reasons": skip_reasons,
+        "degenerate_frames": degenerate,
+        "imu_samples_dropped": stats.imu_dropped,
+        "undecodable_messages": bad_messages,
+        "extrinsics_from": extrinsics_source,
+        "ms_per_frame_median": median,
+        "ms_per_frame_p95": p95,
+        "ms_per_frame_mean": if ms.is_empty() { 0.0 } else { ms.iter().sum::<f64>() / ms.len() as f64 },
+    });
+    if !truth.is_empty() {
+        match traj::evaluate(&est, &truth) {
+            Ok(m) => {
+                out["ate_rmse_m"] = json!(m.ate.rmse);
+                out["ate_max_m"] = json!(m.ate.max);
+                out["rpe_trans_per_m"] = json!(m.rpe_trans_per_m.rmse);
+                out["rpe_rot_deg_per_m"] = json!(m.rpe_rot_deg_per_m.rmse);
+                out["rpe_trans_frame_m"] = json!(m.rpe_trans_frame.rmse);
+                out["rpe_rot_frame_deg"] = json!(m.rpe_rot_deg_frame.rmse);
+                out["path_length_m"] = json!(m.path_length_m);
+            }
+            Err(e) => out["metrics_error"] = json!(e.to_string()),
+        }
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "{} frames -> {} ({} skipped, {} degenerate), {:.2} ms/frame median, {:.2} p95",
+            est.len(),
+            args.out.display(),
+            out["frames_skipped"],
+            degenerate,
+            median,
+            p95
+        );
+        if let Some(a) = out.get("ate_rmse_m") {
+            println!(
+                "ATE {:.4} m, RPE {:.4} m/m, {:.4} deg/m over {:.1} m",
+                a.as_f64().unwrap_or(f64::NAN),
+                out["rpe_trans_per_m"].as_f64().unwrap_or(f64::NAN),
+                out["rpe_rot_deg_per_m"].as_f64().unwrap_or(f64::NAN),
+                out["path_length_m"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A short category for the skip-reason counts ("empty frame", "non-finite", "out of order", ...).
+fn short_reason(reason: &str, kind: &str) -> String {
+    if reason.starts_with("empty") {
+        "empty".into()
+    } else if reason.contains("not after") {
+        "out_of_order".into()
+    } else if reason.contains("usable") {
+        "too_few_usable_points".into()
+    } else if reason.contains("IMU") {
+        "no_imu".into()
+    } else {
+        kind.to_string()
+    }
 }
