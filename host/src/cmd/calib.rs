@@ -1,9 +1,238 @@
-//! (being built)
-use anyhow::Result;
+//! `humanoid calib lidar-camera`: targetless LiDAR–camera extrinsic calibration from one dense cloud and one image
+//! (or the first seconds of a recording). The output file is written only on success, atomically.
+use std::path::{Path, PathBuf};
 
-#[derive(Debug, clap::Args)]
-pub struct CalibArgs {}
+use anyhow::{Context, Result, bail};
+use calib::io::{self, Gray};
+use calib::{CalibConfig, Cloud};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
 
-pub fn run(_args: &CalibArgs) -> Result<()> {
-    anyhow::bail!("not built yet")
+#[derive(Debug, Args)]
+pub struct CalibArgs {
+    #[command(subcommand)]
+    command: CalibCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum CalibCommand {
+    /// T_camera_lidar from natural geometric and intensity edges (no target).
+    LidarCamera(LidarCameraArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct LidarCameraArgs {
+    /// Dense cloud in the LiDAR frame: PCD (ascii, binary, binary_compressed) or PLY, with x y z [intensity].
+    #[arg(long, conflicts_with = "bag", required_unless_present = "bag")]
+    cloud: Option<PathBuf>,
+    /// An MCAP recording: /lidar/points (the first --frames, static sensor), /camera/image_raw, /camera/camera_info.
+    #[arg(long)]
+    bag: Option<PathBuf>,
+    /// LiDAR frames to accumulate from --bag (a Mid-70 needs seconds: 20 frames = 2 s).
+    #[arg(long, default_value_t = 20)]
+    frames: usize,
+    /// Camera image (PNG or JPEG); with --bag, defaults to the frame nearest the end of the accumulated LiDAR frames.
+    #[arg(long)]
+    image: Option<PathBuf>,
+    /// Camera model, ROS camera_info YAML (plumb_bob); with --bag, defaults to /camera/camera_info.
+    #[arg(long)]
+    intrinsics: Option<PathBuf>,
+    /// Initial guess: `T_camera_lidar: {translation: [x, y, z], rotation: [qx, qy, qz, qw]}`.
+    #[arg(long)]
+    init: PathBuf,
+    /// Where the calibrated extrinsic goes (same layout as --init); untouched on any error.
+    #[arg(long)]
+    out: PathBuf,
+    /// Calibration settings.
+    #[arg(long, default_value = "config/calib.toml")]
+    config: PathBuf,
+    /// Outdoor scene: 1 m voxels instead of 0.5 m.
+    #[arg(long)]
+    outdoor: bool,
+    /// Field of view of the LiDAR for the virtual intensity cameras, degrees (Mid-70: 70.4; spinning: 360).
+    #[arg(long)]
+    lidar_fov: Option<f64>,
+    /// Ablation: geometric edges only.
+    #[arg(long)]
+    no_intensity: bool,
+    /// Write the result even when the solver did not converge.
+    #[arg(long)]
+    force: bool,
+    /// Picture of the projected LiDAR edges before (left, red) and after (right, green).
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+    /// One JSON object on stdout instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: &CalibArgs) -> Result<()> {
+    match &args.command {
+        CalibCommand::LidarCamera(a) => lidar_camera(a),
+    }
+}
+
+fn load_config(a: &LidarCameraArgs) -> Result<CalibConfig> {
+    let mut cfg = if a.config.exists() {
+        CalibConfig::load(&a.config)?
+    } else if a.config == Path::new("config/calib.toml") {
+        CalibConfig::default()
+    } else {
+        bail!("--config {}: no such file", a.config.display());
+    };
+    if a.outdoor {
+        cfg.geometric.voxel_m = 1.0;
+    }
+    if let Some(f) = a.lidar_fov {
+        cfg.intensity.lidar_fov_deg = f;
+    }
+    cfg.validate(&a.config)?;
+    Ok(cfg)
+}
+
+fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
+    let cfg = load_config(a)?;
+    let show = !a.json && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let bar = if show { ProgressBar::new(100) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("reading inputs");
+    let init = io::read_extrinsic(&a.init).context("--init")?;
+    let (cloud, image, intrinsics) = if let Some(bag) = &a.bag {
+        let data =
+            io::read_bag(bag, a.frames.max(1), usize::MAX).with_context(|| format!("--bag {}", bag.display()))?;
+        if data.lidar.is_empty() {
+            bail!("--bag {}: no /lidar/points messages", bag.display());
+        }
+        let cloud = Cloud::from_static_frames(&data.lidar);
+        let end = data.lidar.last().map(|f| f.stamp).unwrap_or_default();
+        let image =
+            match &a.image {
+                Some(p) => io::read_image(p).context("--image")?,
+                None => data.images.iter().min_by_key(|im| (im.stamp.0 - end.0).abs()).cloned().with_context(|| {
+                    format!("--bag {}: no /camera/image_raw messages (or give --image)", bag.display())
+                })?,
+            };
+        let intrinsics = match &a.intrinsics {
+            Some(p) => io::read_camera_yaml(p).context("--intrinsics")?,
+            None => data
+                .intrinsics
+                .with_context(|| format!("--bag {}: no /camera/camera_info (give --intrinsics)", bag.display()))?,
+        };
+        (cloud, image, intrinsics)
+    } else {
+        let path = a.cloud.as_ref().context("--cloud or --bag is required")?;
+        let cloud = io::read_cloud(path).context("--cloud")?;
+        let image = io::read_image(a.image.as_ref().context("--image is required with --cloud")?).context("--image")?;
+        let intrinsics = io::read_camera_yaml(a.intrinsics.as_ref().context("--intrinsics is required with --cloud")?)
+            .context("--intrinsics")?;
+        (cloud, image, intrinsics)
+    };
+    let gray = Gray::from_image(&image)?;
+    let progress = |stage: &str, f: f64| {
+        bar.set_position((f * 100.0) as u64);
+        bar.set_message(stage.to_string());
+    };
+    let with_intensity = !a.no_intensity;
+    let result = (|| -> Result<_> {
+        let start = std::time::Instant::now();
+        if gray.width != intrinsics.width as usize || gray.height != intrinsics.height as usize {
+            bail!(
+                "the image is {}×{} but the camera model says {}×{}",
+                gray.width,
+                gray.height,
+                intrinsics.width,
+                intrinsics.height
+            );
+        }
+        progress("image edges", 0.0);
+        let edges = calib::detect_image_edges(&gray, &cfg.image)?;
+        progress("LiDAR edges", 0.1);
+        let features = calib::extract_features(&cloud, &cfg, with_intensity)?;
+        let mut r = calib::calibrate_with_features(&features, &edges, &intrinsics, &init, &cfg, &progress)?;
+        r.seconds = start.elapsed().as_secs_f64();
+        Ok((r, features, edges))
+    })();
+    bar.finish_and_clear();
+    let (r, features, edges) = result?;
+    let rot_change = r.t_camera_lidar.rotation.angle_to(&init.rotation).to_degrees();
+    let trans_change = (r.t_camera_lidar.translation.vector - init.translation.vector).norm();
+    let (srot, strans) = r.sigmas();
+    if !r.converged && !a.force {
+        bail!(
+            "the solver did not converge (RMSE {:.3} px, {} matches); {} not written (--force writes it anyway)",
+            r.rmse_px,
+            r.matched_points,
+            a.out.display()
+        );
+    }
+    if let Some(ov) = &a.overlay {
+        let proj = calib::solve::Projector::new(&intrinsics);
+        let pic = calib::overlay::before_after(&image, Some(&edges), &features.edges, &proj, &init, &r.t_camera_lidar);
+        let mut png = Vec::new();
+        pic.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).context("encoding the overlay")?;
+        io::write_atomic(ov, &png).context("--overlay")?;
+    }
+    let comment = format!(
+        "humanoid calib lidar-camera: RMSE {:.3} px over {} matched edge points ({} geometric, {} intensity)\n\
+         1-sigma rotation [deg] {:.4} {:.4} {:.4}, translation [m] {:.5} {:.5} {:.5}",
+        r.rmse_px,
+        r.matched_points,
+        r.matched_geometric,
+        r.matched_intensity,
+        srot[0],
+        srot[1],
+        srot[2],
+        strans[0],
+        strans[1],
+        strans[2]
+    );
+    io::write_atomic(&a.out, io::extrinsic_yaml(&r.t_camera_lidar, &comment).as_bytes()).context("--out")?;
+    if a.json {
+        let v = r.t_camera_lidar.translation.vector;
+        let q = r.t_camera_lidar.rotation.quaternion();
+        let j = serde_json::json!({
+            "converged": r.converged,
+            "reprojection_rmse_px": r.rmse_px,
+            "matched_points": r.matched_points,
+            "matched_geometric": r.matched_geometric,
+            "matched_intensity": r.matched_intensity,
+            "rotation_change_deg": rot_change,
+            "translation_change_m": trans_change,
+            "seconds": r.seconds,
+            "uncertainty": {"rotation_deg": srot, "translation_m": strans},
+            "lidar_edges": {"geometric": r.geometric_edges, "intensity": r.intensity_edges},
+            "image_edges": r.image_edges,
+            "cloud_points": cloud.len(),
+            "rotation_searched": r.rotation_searched,
+            "intensity": with_intensity,
+            "t_camera_lidar": {"translation": [v.x, v.y, v.z], "rotation": [q.i, q.j, q.k, q.w]},
+            "out": a.out,
+        });
+        println!("{j}");
+    } else {
+        println!(
+            "converged: {}\nRMSE {:.3} px over {} matched points ({} geometric, {} intensity)\n\
+             change from --init: {:.3}° and {:.4} m\n1σ: rotation {:.4}/{:.4}/{:.4}°, translation {:.4}/{:.4}/{:.4} m\n\
+             {:.2} s; written to {}",
+            r.converged,
+            r.rmse_px,
+            r.matched_points,
+            r.matched_geometric,
+            r.matched_intensity,
+            rot_change,
+            trans_change,
+            srot[0],
+            srot[1],
+            srot[2],
+            strans[0],
+            strans[1],
+            strans[2],
+            r.seconds,
+            a.out.display()
+        );
+    }
+    Ok(())
 }

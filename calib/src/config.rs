@@ -1,0 +1,301 @@
+//! The calibration's knobs (`config/calib.toml`), validated on load; unknown keys are errors.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::CalibError;
+
+/// Depth-continuous edges from planes fitted per voxel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GeometricConfig {
+    /// Voxel edge: 0.5 m indoors, 1.0 m outdoors (the paper, livox_camera_calib).
+    pub voxel_m: f64,
+    pub min_voxel_points: usize,
+    pub ransac_threshold_m: f64,
+    pub ransac_iterations: usize,
+    pub min_plane_points: usize,
+    pub max_planes_per_voxel: usize,
+    /// Two planes form an edge when the angle between their normals lies in [min, max].
+    pub min_angle_deg: f64,
+    pub max_angle_deg: f64,
+    /// A line sample is kept only where both planes have points within this distance of it.
+    pub edge_band_m: f64,
+    pub edge_sample_m: f64,
+    pub min_edge_length_m: f64,
+}
+
+impl Default for GeometricConfig {
+    fn default() -> Self {
+        GeometricConfig {
+            voxel_m: 0.5,
+            min_voxel_points: 60,
+            ransac_threshold_m: 0.04,
+            ransac_iterations: 150,
+            min_plane_points: 60,
+            max_planes_per_voxel: 3,
+            min_angle_deg: 30.0,
+            max_angle_deg: 150.0,
+            edge_band_m: 0.08,
+            edge_sample_m: 0.01,
+            min_edge_length_m: 0.08,
+        }
+    }
+}
+
+/// Intensity edges from per-plane virtual images (§2.2.3, §2.3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IntensityConfig {
+    pub enabled: bool,
+    pub max_planes: usize,
+    pub plane_threshold_m: f64,
+    pub min_plane_points: usize,
+    pub min_plane_area_m2: f64,
+    /// θ_l of Eq. 3: the LiDAR's field of view (Mid-70: 70.4°; a spinning LiDAR: 360°).
+    pub lidar_fov_deg: f64,
+    /// Angular size of a virtual pixel; 0 = from the cloud's point spacing (ψ_l = θ_l / pixel).
+    pub virtual_pixel_deg: f64,
+    /// Neighbourhood outlier filter: a pixel this far (intensity units) from its neighbours' median is dropped.
+    pub outlier_threshold: f64,
+    /// Passes of hole filling (an empty pixel with ≥ 3 filled neighbours takes their mean); a spinning LiDAR's
+    /// rings leave wider gaps than a Mid-70's rosette.
+    pub fill_passes: usize,
+    /// σ of Eq. 2, virtual pixels.
+    pub sigma_px: f64,
+    pub canny_low: f64,
+    pub canny_high: f64,
+    /// Edges this close to the plane's own outline are the plane's boundary, not texture.
+    pub boundary_margin_px: f64,
+    pub min_contour_px: usize,
+}
+
+impl Default for IntensityConfig {
+    fn default() -> Self {
+        IntensityConfig {
+            enabled: true,
+            max_planes: 10,
+            plane_threshold_m: 0.03,
+            min_plane_points: 1500,
+            min_plane_area_m2: 0.25,
+            lidar_fov_deg: 70.4,
+            virtual_pixel_deg: 0.0,
+            outlier_threshold: 30.0,
+            fill_passes: 2,
+            sigma_px: 1.0,
+            canny_low: 10.0,
+            canny_high: 25.0,
+            boundary_margin_px: 3.0,
+            min_contour_px: 6,
+        }
+    }
+}
+
+/// Image edges (§2.2.1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImageConfig {
+    pub sigma_px: f64,
+    /// Hysteresis thresholds on the Sobel gradient magnitude of the blurred 8-bit grey image.
+    pub canny_low: f64,
+    pub canny_high: f64,
+    /// Contours (8-connected edge chains) shorter than this are texture noise.
+    pub min_contour_px: usize,
+}
+
+impl Default for ImageConfig {
+    fn default() -> Self {
+        ImageConfig { sigma_px: 1.0, canny_low: 20.0, canny_high: 50.0, min_contour_px: 25 }
+    }
+}
+
+/// Matching and the Levenberg–Marquardt solve (§2.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SolverConfig {
+    pub k_neighbors: usize,
+    /// Coarse-to-fine matching gates, pixels: a match needs its k neighbours within the gate.
+    pub thresholds_px: Vec<f64>,
+    /// The k neighbours must look like a line: smallest/largest eigenvalue of S_i below this.
+    pub max_line_ratio: f64,
+    /// The projected LiDAR edge and the image edge must agree in direction within this angle.
+    pub max_direction_deg: f64,
+    pub lm_iterations: usize,
+    /// Huber loss width, pixels.
+    pub huber_px: f64,
+    pub rotation_search: bool,
+    /// Half-width of the rotation search box, degrees (a search runs when the initial alignment is poor).
+    pub rotation_search_deg: f64,
+    pub min_matches: usize,
+    /// Edge points hidden from the camera behind nearer LiDAR points (z-buffer on this grid, pixels) are dropped.
+    pub occlusion_cell_px: f64,
+}
+
+impl Default for SolverConfig {
+    fn default() -> Self {
+        SolverConfig {
+            k_neighbors: 7,
+            thresholds_px: vec![20.0, 10.0, 5.0, 3.0, 1.5, 0.7],
+            max_line_ratio: 0.15,
+            max_direction_deg: 25.0,
+            lm_iterations: 12,
+            huber_px: 1.0,
+            rotation_search: true,
+            rotation_search_deg: 4.0,
+            min_matches: 30,
+            occlusion_cell_px: 8.0,
+        }
+    }
+}
+
+/// Online recalibration (Alg. S3 and the monitor).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OnlineConfig {
+    /// Frames kept for re-estimation, seconds.
+    pub window_s: f64,
+    /// η0 of Alg. S3.
+    pub eta0: f64,
+    /// λ of the damped Gauss–Newton step.
+    pub damping: f64,
+    pub max_iterations: usize,
+    /// ε_tol on ‖δ‖.
+    pub tolerance: f64,
+    /// Reference uncertainty (degrees) that σ_pred² is counted in: η = η0 / (1 + (σ_rot/ref)²).
+    pub sigma_ref_deg: f64,
+    /// An IMU specific-force spike above this (m/s², gravity removed) is an impact.
+    pub impact_accel: f64,
+    /// A residual this many times its running baseline, `trigger_frames` frames in a row, triggers re-estimation.
+    pub residual_ratio: f64,
+    pub trigger_frames: usize,
+    /// Gate for the monitor's residual, pixels (matches beyond it count as misaligned).
+    pub gate_px: f64,
+    /// Minimum time between re-estimations, seconds.
+    pub cooldown_s: f64,
+}
+
+impl Default for OnlineConfig {
+    fn default() -> Self {
+        OnlineConfig {
+            window_s: 1.0,
+            eta0: 1.0,
+            damping: 1e-3,
+            max_iterations: 30,
+            tolerance: 1e-7,
+            sigma_ref_deg: 0.05,
+            impact_accel: 30.0,
+            residual_ratio: 1.5,
+            trigger_frames: 3,
+            gate_px: 6.0,
+            cooldown_s: 0.5,
+        }
+    }
+}
+
+/// All of `config/calib.toml`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibConfig {
+    pub geometric: GeometricConfig,
+    pub intensity: IntensityConfig,
+    pub image: ImageConfig,
+    pub solver: SolverConfig,
+    pub online: OnlineConfig,
+}
+
+impl CalibConfig {
+    pub fn load(path: &Path) -> Result<CalibConfig, CalibError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| CalibError::Io { path: path.to_path_buf(), source })?;
+        CalibConfig::from_toml_str(&text, path)
+    }
+
+    pub fn from_toml_str(text: &str, source: &Path) -> Result<CalibConfig, CalibError> {
+        let cfg: CalibConfig = toml::from_str(text)
+            .map_err(|e| CalibError::Format { path: source.to_path_buf(), reason: e.to_string() })?;
+        cfg.validate(source)?;
+        Ok(cfg)
+    }
+
+    /// Checks ranges; the error names the key.
+    pub fn validate(&self, source: &Path) -> Result<(), CalibError> {
+        let err =
+            |key: &str, reason: String| CalibError::Config { path: source.to_path_buf(), key: key.to_string(), reason };
+        let pos = |key: &str, v: f64| -> Result<(), CalibError> {
+            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(err(key, format!("{v} must be > 0"))) }
+        };
+        let g = &self.geometric;
+        pos("geometric.voxel_m", g.voxel_m)?;
+        pos("geometric.ransac_threshold_m", g.ransac_threshold_m)?;
+        pos("geometric.edge_band_m", g.edge_band_m)?;
+        pos("geometric.edge_sample_m", g.edge_sample_m)?;
+        if g.min_plane_points < 3 {
+            return Err(err("geometric.min_plane_points", format!("{} must be >= 3", g.min_plane_points)));
+        }
+        if !(0.0 < g.min_angle_deg && g.min_angle_deg < g.max_angle_deg && g.max_angle_deg < 180.0) {
+            return Err(err(
+                "geometric.min_angle_deg",
+                format!("need 0 < min ({}) < max ({}) < 180", g.min_angle_deg, g.max_angle_deg),
+            ));
+        }
+        let i = &self.intensity;
+        pos("intensity.plane_threshold_m", i.plane_threshold_m)?;
+        pos("intensity.lidar_fov_deg", i.lidar_fov_deg)?;
+        pos("intensity.sigma_px", i.sigma_px)?;
+        if !(i.virtual_pixel_deg.is_finite() && i.virtual_pixel_deg >= 0.0) {
+            return Err(err("intensity.virtual_pixel_deg", format!("{} must be >= 0", i.virtual_pixel_deg)));
+        }
+        if !(i.canny_low > 0.0 && i.canny_low <= i.canny_high) {
+            return Err(err(
+                "intensity.canny_low",
+                format!("need 0 < low ({}) <= high ({})", i.canny_low, i.canny_high),
+            ));
+        }
+        let m = &self.image;
+        pos("image.sigma_px", m.sigma_px)?;
+        if !(m.canny_low > 0.0 && m.canny_low <= m.canny_high) {
+            return Err(err("image.canny_low", format!("need 0 < low ({}) <= high ({})", m.canny_low, m.canny_high)));
+        }
+        let s = &self.solver;
+        if s.k_neighbors < 2 {
+            return Err(err("solver.k_neighbors", format!("{} must be >= 2", s.k_neighbors)));
+        }
+        if s.thresholds_px.is_empty() || s.thresholds_px.iter().any(|t| !(t.is_finite() && *t > 0.0)) {
+            return Err(err(
+                "solver.thresholds_px",
+                format!("{:?} must be a non-empty list of values > 0", s.thresholds_px),
+            ));
+        }
+        pos("solver.huber_px", s.huber_px)?;
+        pos("solver.rotation_search_deg", s.rotation_search_deg)?;
+        pos("solver.occlusion_cell_px", s.occlusion_cell_px)?;
+        let o = &self.online;
+        pos("online.window_s", o.window_s)?;
+        pos("online.eta0", o.eta0)?;
+        pos("online.sigma_ref_deg", o.sigma_ref_deg)?;
+        pos("online.impact_accel", o.impact_accel)?;
+        pos("online.gate_px", o.gate_px)?;
+        if o.residual_ratio.is_nan() || o.residual_ratio <= 1.0 {
+            return Err(err("online.residual_ratio", format!("{} must be > 1", o.residual_ratio)));
+        }
+        if o.damping.is_nan() || o.damping < 0.0 {
+            return Err(err("online.damping", format!("{} must be >= 0", o.damping)));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_and_bad_keys_are_named() {
+        let e = CalibConfig::from_toml_str("[solver]\nhubber_px = 1.0\n", Path::new("c.toml")).unwrap_err();
+        assert!(e.to_string().contains("hubber_px"), "{e}");
+        let e = CalibConfig::from_toml_str("[geometric]\nvoxel_m = -1.0\n", Path::new("c.toml")).unwrap_err();
+        assert!(e.to_string().contains("geometric.voxel_m") && e.to_string().contains("-1"), "{e}");
+        assert_eq!(CalibConfig::from_toml_str("", Path::new("c.toml")).unwrap(), CalibConfig::default());
+    }
+}

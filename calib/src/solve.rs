@@ -1,0 +1,571 @@
+//! Matching LiDAR edges to image edges and solving for `T_camera_lidar` (the humanoid paper §2.4).
+//!
+//! Each LiDAR edge point is projected with the current estimate through the camera's plumb_bob model; its k nearest
+//! image edge points (a kd-tree over the sub-pixel edges) give a centroid q̄ and a line normal n (the smallest
+//! eigenvector of their scatter, Eq. 5); the residual is nᵀ(π(T p) − q̄) (Eq. 6). A match needs all k neighbours
+//! inside the current gate, the neighbours to look like a line, and the projected LiDAR edge direction to agree with
+//! the image edge; points the camera cannot see (behind nearer LiDAR points, a z-buffer) are left out.
+//! Levenberg–Marquardt on SE(3) (left perturbation in the camera frame, Huber loss) runs on fixed matches, then the
+//! matches are redone, through coarse-to-fine gates. When the initial alignment is poor a rotation search over a
+//! grid (scored by the image's edge-distance map) picks the starting point. The covariance is σ² H⁻¹ at the end.
+
+use std::num::NonZero;
+use std::time::Instant;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use msgs::CameraIntrinsics;
+use nalgebra::{
+    Isometry3, Matrix2, Matrix2x3, Matrix6, Point3, SymmetricEigen, UnitQuaternion, Vector2, Vector3, Vector6,
+};
+use rayon::prelude::*;
+
+use crate::CalibError;
+use crate::cloud::Cloud;
+use crate::config::{CalibConfig, SolverConfig};
+use crate::edges2d::{ImageEdges, detect_image_edges};
+use crate::features::{EdgeKind, EdgePoint, LidarFeatures, extract_features};
+use crate::io::Gray;
+
+/// A calibration's outcome.
+#[derive(Debug, Clone)]
+pub struct CalibResult {
+    pub t_camera_lidar: Isometry3<f64>,
+    pub converged: bool,
+    /// RMS of the point-to-line residuals of the final matches, pixels.
+    pub rmse_px: f64,
+    pub matched_points: usize,
+    pub matched_geometric: usize,
+    pub matched_intensity: usize,
+    pub lidar_edges: usize,
+    pub geometric_edges: usize,
+    pub intensity_edges: usize,
+    pub image_edges: usize,
+    /// Covariance of the left perturbation `[δθ (rad); δt (m)]` in the camera frame, σ² H⁻¹.
+    pub covariance: Matrix6<f64>,
+    pub rotation_searched: bool,
+    pub iterations: usize,
+    pub seconds: f64,
+}
+
+impl CalibResult {
+    /// 1σ of the rotation (deg, about camera x, y, z) and translation (m).
+    pub fn sigmas(&self) -> ([f64; 3], [f64; 3]) {
+        let s = |i: usize| self.covariance[(i, i)].max(0.0).sqrt();
+        ([s(0).to_degrees(), s(1).to_degrees(), s(2).to_degrees()], [s(3), s(4), s(5)])
+    }
+}
+
+/// Projection of a camera-frame point with the Jacobian `∂(u, v)/∂p_c`, within the radius where the distortion
+/// polynomial is still monotonic (beyond it a far-off point could fold back into the image).
+pub struct Projector {
+    pub c: CameraIntrinsics,
+    max_r2: f64,
+}
+
+impl Projector {
+    pub fn new(c: &CameraIntrinsics) -> Projector {
+        // The undistorted radius of the image corners, with a margin; capped where the radial factor turns.
+        let corners = [(0.0, 0.0), (c.width as f64, 0.0), (0.0, c.height as f64), (c.width as f64, c.height as f64)];
+        let mut r2 = 0f64;
+        for (u, v) in corners {
+            let xy = c
+                .undistort(Vector2::new((u - c.cx) / c.fx, (v - c.cy) / c.fy))
+                .unwrap_or(Vector2::new((u - c.cx) / c.fx, (v - c.cy) / c.fy));
+            r2 = r2.max(xy.norm_squared());
+        }
+        let mut max_r2 = r2 * 1.2;
+        // d(r·radial)/dr > 0 up to max_r2.
+        let [k1, k2, _, _, k3] = c.distortion;
+        let mut s = 0.0;
+        while s < max_r2 {
+            if 1.0 + 3.0 * k1 * s + 5.0 * k2 * s * s + 7.0 * k3 * s * s * s <= 0.05 {
+                max_r2 = s;
+                break;
+            }
+            s += max_r2 / 200.0;
+        }
+        Projector { c: *c, max_r2 }
+    }
+
+    pub fn project(&self, p: &Vector3<f64>) -> Option<Vector2<f64>> {
+        if p.z < 0.05 {
+            return None;
+        }
+        let xy = Vector2::new(p.x / p.z, p.y / p.z);
+        if xy.norm_squared() > self.max_r2 {
+            return None;
+        }
+        let d = self.c.distort(xy);
+        Some(Vector2::new(self.c.fx * d.x + self.c.cx, self.c.fy * d.y + self.c.cy))
+    }
+
+    pub fn project_jac(&self, p: &Vector3<f64>) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+        if p.z < 0.05 {
+            return None;
+        }
+        let (x, y, iz) = (p.x / p.z, p.y / p.z, 1.0 / p.z);
+        let r2 = x * x + y * y;
+        if r2 > self.max_r2 {
+            return None;
+        }
+        let [k1, k2, p1, p2, k3] = self.c.distortion;
+        let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        let dr = k1 + 2.0 * k2 * r2 + 3.0 * k3 * r2 * r2;
+        let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+        let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+        let dxx = radial + 2.0 * x * x * dr + 2.0 * p1 * y + 6.0 * p2 * x;
+        let dxy = 2.0 * x * y * dr + 2.0 * p1 * x + 2.0 * p2 * y;
+        let dyy = radial + 2.0 * y * y * dr + 6.0 * p1 * y + 2.0 * p2 * x;
+        let dd = Matrix2::new(self.c.fx * dxx, self.c.fx * dxy, self.c.fy * dxy, self.c.fy * dyy);
+        let dn = Matrix2x3::new(iz, 0.0, -x * iz, 0.0, iz, -y * iz);
+        Some((Vector2::new(self.c.fx * xd + self.c.cx, self.c.fy * yd + self.c.cy), dd * dn))
+    }
+
+    pub fn inside(&self, uv: &Vector2<f64>, margin: f64) -> bool {
+        uv.x >= margin
+            && uv.y >= margin
+            && uv.x <= self.c.width as f64 - 1.0 - margin
+            && uv.y <= self.c.height as f64 - 1.0 - margin
+    }
+}
+
+/// The image side of matching: a kd-tree of edge points and their tangents.
+pub struct EdgeIndex<'a> {
+    pub edges: &'a ImageEdges,
+    tree: ImmutableKdTree<f32, 2>,
+}
+
+impl<'a> EdgeIndex<'a> {
+    pub fn new(edges: &'a ImageEdges) -> EdgeIndex<'a> {
+        let tree = ImmutableKdTree::new_from_slice(&edges.map.points).expect("finite edge points");
+        EdgeIndex { edges, tree }
+    }
+}
+
+/// One point-to-line correspondence: the LiDAR point (in the frame the solve moves) and the image line.
+#[derive(Debug, Clone, Copy)]
+pub struct Match {
+    pub p: Point3<f64>,
+    pub n: Vector2<f64>,
+    pub q: Vector2<f64>,
+    pub kind: EdgeKind,
+}
+
+/// A z-buffer of the cloud seen by the camera, for the visibility test.
+struct ZBuffer {
+    cell: f64,
+    w: usize,
+    h: usize,
+    depth: Vec<f32>,
+}
+
+impl ZBuffer {
+    fn new(occluders: &[Point3<f32>], t: &Isometry3<f64>, proj: &Projector, cell: f64) -> ZBuffer {
+        let w = (proj.c.width as f64 / cell).ceil() as usize + 1;
+        let h = (proj.c.height as f64 / cell).ceil() as usize + 1;
+        let mut depth = vec![f32::INFINITY; w * h];
+        for p in occluders {
+            let pc = t * p.cast::<f64>();
+            if let Some(uv) = proj.project(&pc.coords)
+                && proj.inside(&uv, 0.0)
+            {
+                let i = (uv.y / cell) as usize * w + (uv.x / cell) as usize;
+                depth[i] = depth[i].min(pc.z as f32);
+            }
+        }
+        ZBuffer { cell, w, h, depth }
+    }
+
+    fn visible(&self, uv: &Vector2<f64>, z: f64) -> bool {
+        let (x, y) = ((uv.x / self.cell) as usize, (uv.y / self.cell) as usize);
+        if x >= self.w || y >= self.h {
+            return true;
+        }
+        let zmin = f64::from(self.depth[y * self.w + x]);
+        z <= zmin + 0.15 + 0.05 * z
+    }
+}
+
+/// Finds matches for `points` (already in the frame `t` maps into the camera) within `gate` pixels.
+pub fn find_matches(
+    points: &[EdgePoint],
+    t: &Isometry3<f64>,
+    proj: &Projector,
+    index: &EdgeIndex,
+    cfg: &SolverConfig,
+    gate: f64,
+    zbuf: Option<&[Point3<f32>]>,
+) -> Vec<Match> {
+    let zb = zbuf.map(|o| ZBuffer::new(o, t, proj, cfg.occlusion_cell_px));
+    let k = NonZero::new(cfg.k_neighbors).unwrap_or(NonZero::<usize>::MIN);
+    // The k neighbours run along the edge (pixel-spaced): they may lie up to k/2 px beyond the gate, which itself
+    // bounds the point-to-line distance.
+    let reach = gate + 0.5 * cfg.k_neighbors as f64;
+    let reach2 = (reach * reach) as f32;
+    let cos_dir = cfg.max_direction_deg.to_radians().cos();
+    points
+        .par_iter()
+        .filter_map(|e| {
+            let pc = t * e.p;
+            let (uv, j) = proj.project_jac(&pc.coords)?;
+            if !proj.inside(&uv, 1.0) {
+                return None;
+            }
+            if let Some(zb) = &zb
+                && !zb.visible(&uv, pc.z)
+            {
+                return None;
+            }
+            let nn = index.tree.query(&[uv.x as f32, uv.y as f32]).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+            if nn.len() < k.get() || nn.iter().any(|r| r.distance > reach2) {
+                return None;
+            }
+            let pts = &index.edges.map.points;
+            let mut c = Vector2::zeros();
+            for r in &nn {
+                let q = pts[r.item as usize];
+                c += Vector2::new(f64::from(q[0]), f64::from(q[1]));
+            }
+            c /= nn.len() as f64;
+            let mut s = Matrix2::zeros();
+            for r in &nn {
+                let q = pts[r.item as usize];
+                let d = Vector2::new(f64::from(q[0]), f64::from(q[1])) - c;
+                s += d * d.transpose();
+            }
+            s /= nn.len() as f64;
+            let eig = SymmetricEigen::new(s);
+            let (i0, i1) = if eig.eigenvalues[0] <= eig.eigenvalues[1] { (0, 1) } else { (1, 0) };
+            let (l0, l1) = (eig.eigenvalues[i0], eig.eigenvalues[i1]);
+            if l1 < 1e-6 || l0 / l1 > cfg.max_line_ratio {
+                return None;
+            }
+            let n = eig.eigenvectors.column(i0).into_owned();
+            // The LiDAR edge's image direction must run along the image line.
+            let d2 = j * (t.rotation * e.dir);
+            if d2.norm() < 1e-9 {
+                return None;
+            }
+            let tangent = Vector2::new(-n.y, n.x);
+            if (d2.normalize().dot(&tangent)).abs() < cos_dir {
+                return None;
+            }
+            if n.dot(&(uv - c)).abs() > gate {
+                return None;
+            }
+            Some(Match { p: e.p, n, q: c, kind: e.kind })
+        })
+        .collect()
+}
+
+fn huber(r: f64, delta: f64) -> (f64, f64) {
+    let a = r.abs();
+    if a <= delta { (0.5 * r * r, 1.0) } else { (delta * (a - 0.5 * delta), delta / a) }
+}
+
+/// Residuals' normal equations at `t`: (H, g, cost, Σ w r², Σ r², n).
+fn normal_equations(
+    m: &[Match],
+    t: &Isometry3<f64>,
+    proj: &Projector,
+    delta: f64,
+) -> (Matrix6<f64>, Vector6<f64>, f64, f64, f64, usize) {
+    m.par_iter()
+        .fold(
+            || (Matrix6::zeros(), Vector6::zeros(), 0.0, 0.0, 0.0, 0usize),
+            |mut acc, mm| {
+                let pc = t * mm.p;
+                if let Some((uv, jp)) = proj.project_jac(&pc.coords) {
+                    let r = mm.n.dot(&(uv - mm.q));
+                    let nj = mm.n.transpose() * jp; // 1×3
+                    let c = pc.coords;
+                    // ∂p_c/∂δθ = −[p_c]×, ∂p_c/∂δt = I.
+                    let jr =
+                        Vector3::new(nj[1] * -c.z + nj[2] * c.y, nj[0] * c.z - nj[2] * c.x, -nj[0] * c.y + nj[1] * c.x);
+                    let jrow = Vector6::new(jr.x, jr.y, jr.z, nj[0], nj[1], nj[2]);
+                    let (rho, w) = huber(r, delta);
+                    acc.0 += jrow * jrow.transpose() * w;
+                    acc.1 += jrow * (w * r);
+                    acc.2 += rho;
+                    acc.3 += w * r * r;
+                    acc.4 += r * r;
+                    acc.5 += 1;
+                } else {
+                    acc.2 += 0.5 * delta * delta * 100.0;
+                }
+                acc
+            },
+        )
+        .reduce(
+            || (Matrix6::zeros(), Vector6::zeros(), 0.0, 0.0, 0.0, 0usize),
+            |a, b| (a.0 + b.0, a.1 + b.1, a.2 + b.2, a.3 + b.3, a.4 + b.4, a.5 + b.5),
+        )
+}
+
+/// Left perturbation `[δθ; δt]` applied to `t`.
+pub fn apply_left(delta: &Vector6<f64>, t: &Isometry3<f64>) -> Isometry3<f64> {
+    let dr = UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2]));
+    let dt = Vector3::new(delta[3], delta[4], delta[5]);
+    Isometry3::from_parts((dr * t.translation.vector + dt).into(), dr * t.rotation)
+}
+
+/// Levenberg–Marquardt on fixed matches; returns the new estimate and whether the last step was tiny.
+pub fn levenberg_marquardt(
+    m: &[Match],
+    t0: &Isometry3<f64>,
+    proj: &Projector,
+    cfg: &SolverConfig,
+) -> (Isometry3<f64>, bool) {
+    let mut t = *t0;
+    let mut lambda = 1e-4;
+    let (mut h, mut g, mut cost, ..) = normal_equations(m, &t, proj, cfg.huber_px);
+    let mut small = false;
+    for _ in 0..cfg.lm_iterations {
+        let mut a = h;
+        for i in 0..6 {
+            a[(i, i)] += lambda * h[(i, i)].max(1e-9);
+        }
+        let Some(step) = a.cholesky().map(|c| c.solve(&-g)) else {
+            lambda *= 10.0;
+            continue;
+        };
+        let cand = apply_left(&step, &t);
+        let (h2, g2, c2, ..) = normal_equations(m, &cand, proj, cfg.huber_px);
+        if c2 < cost {
+            t = cand;
+            (h, g, cost) = (h2, g2, c2);
+            lambda = (lambda * 0.3).max(1e-9);
+            let tiny = step.fixed_rows::<3>(0).norm() < 1e-7 && step.fixed_rows::<3>(3).norm() < 1e-6;
+            if tiny {
+                small = true;
+                break;
+            }
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e6 {
+                small = true;
+                break;
+            }
+        }
+    }
+    (t, small)
+}
+
+/// Score of an estimate for the rotation search: Σ exp(−d²/2s²) over the points, d from the edge-distance map.
+fn alignment_score(points: &[EdgePoint], t: &Isometry3<f64>, proj: &Projector, edges: &ImageEdges, s: f64) -> f64 {
+    let w = edges.map.width;
+    points
+        .iter()
+        .map(|e| {
+            let pc = t * e.p;
+            match proj.project(&pc.coords) {
+                Some(uv) if proj.inside(&uv, 0.0) => {
+                    let d = f64::from(edges.distance[uv.y.round() as usize * w + uv.x.round() as usize]);
+                    (-d * d / (2.0 * s * s)).exp()
+                }
+                _ => 0.0,
+            }
+        })
+        .sum()
+}
+
+/// Grid search over rotations (left perturbations about the camera axes) around `t0`, coarse then fine.
+fn rotation_search(
+    points: &[EdgePoint],
+    t0: &Isometry3<f64>,
+    proj: &Projector,
+    edges: &ImageEdges,
+    half_deg: f64,
+) -> (Isometry3<f64>, f64, f64) {
+    let stride = (points.len() / 2500).max(1);
+    let sample: Vec<EdgePoint> = points.iter().step_by(stride).copied().collect();
+    let s_px = 2.0;
+    let initial = alignment_score(&sample, t0, proj, edges, s_px);
+    let mut best = (*t0, initial);
+    for (half, step) in [(half_deg, half_deg / 4.0), (half_deg / 4.0, half_deg / 16.0)] {
+        let n = (half / step).round() as i32;
+        let centre = best.0;
+        let grid: Vec<(i32, i32, i32)> =
+            (-n..=n).flat_map(|a| (-n..=n).flat_map(move |b| (-n..=n).map(move |c| (a, b, c)))).collect();
+        let cand = grid
+            .par_iter()
+            .map(|&(a, b, c)| {
+                let d = Vector6::new(
+                    (a as f64 * step).to_radians(),
+                    (b as f64 * step).to_radians(),
+                    (c as f64 * step).to_radians(),
+                    0.0,
+                    0.0,
+                    0.0,
+                );
+                // Rotate about the camera centre (translation rotated with it would move the camera).
+                let dr = UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2]));
+                let t = Isometry3::from_parts((dr * centre.translation.vector).into(), dr * centre.rotation);
+                (t, alignment_score(&sample, &t, proj, edges, s_px))
+            })
+            .reduce(|| (centre, f64::MIN), |x, y| if y.1 > x.1 { y } else { x });
+        if cand.1 > best.1 {
+            best = cand;
+        }
+    }
+    (best.0, initial, best.1)
+}
+
+/// Covariance σ² H⁻¹ and the residual statistics of matches at `t`.
+pub fn statistics(m: &[Match], t: &Isometry3<f64>, proj: &Projector, cfg: &SolverConfig) -> (Matrix6<f64>, f64) {
+    let (h, _, _, wr2, r2, n) = normal_equations(m, t, proj, cfg.huber_px);
+    let rmse = if n > 0 { (r2 / n as f64).sqrt() } else { f64::NAN };
+    let sigma2 = if n > 6 { wr2 / (n - 6) as f64 } else { f64::NAN };
+    let cov = h.try_inverse().map(|hi| hi * sigma2).unwrap_or_else(|| Matrix6::from_element(f64::NAN));
+    (cov, rmse)
+}
+
+/// Calibrates from a cloud and an image: features, image edges, then [`calibrate_with_features`].
+pub fn calibrate(
+    cloud: &Cloud,
+    gray: &Gray,
+    intrinsics: &CameraIntrinsics,
+    init: &Isometry3<f64>,
+    cfg: &CalibConfig,
+    with_intensity: bool,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<CalibResult, CalibError> {
+    let start = Instant::now();
+    if gray.width != intrinsics.width as usize || gray.height != intrinsics.height as usize {
+        return Err(CalibError::Input {
+            reason: format!(
+                "the image is {}×{} but the camera model says {}×{}",
+                gray.width, gray.height, intrinsics.width, intrinsics.height
+            ),
+        });
+    }
+    progress("image edges", 0.0);
+    let edges = detect_image_edges(gray, &cfg.image)?;
+    progress("LiDAR edges", 0.1);
+    let features = extract_features(cloud, cfg, with_intensity)?;
+    let mut r = calibrate_with_features(&features, &edges, intrinsics, init, cfg, progress)?;
+    r.seconds = start.elapsed().as_secs_f64();
+    Ok(r)
+}
+
+/// Matching and solving on extracted features.
+pub fn calibrate_with_features(
+    features: &LidarFeatures,
+    edges: &ImageEdges,
+    intrinsics: &CameraIntrinsics,
+    init: &Isometry3<f64>,
+    cfg: &CalibConfig,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<CalibResult, CalibError> {
+    let start = Instant::now();
+    let s = &cfg.solver;
+    let proj = Projector::new(intrinsics);
+    let points = &features.edges;
+    let in_view =
+        points.iter().filter(|e| proj.project(&(init * e.p).coords).is_some_and(|uv| proj.inside(&uv, 0.0))).count();
+    if in_view < s.min_matches {
+        return Err(CalibError::NoOverlap {
+            reason: format!(
+                "it puts {in_view} of {} LiDAR edge points into the {}×{} image (need ≥ {}): wrong frame convention \
+                 (T_camera_lidar maps LiDAR points into the camera optical frame, z forward) or a wrong file?",
+                points.len(),
+                intrinsics.width,
+                intrinsics.height,
+                s.min_matches
+            ),
+        });
+    }
+    let index = EdgeIndex::new(edges);
+    let mut t = *init;
+    let mut searched = false;
+    if s.rotation_search {
+        progress("rotation search", 0.3);
+        let (best, initial, score) = rotation_search(points, &t, &proj, edges, s.rotation_search_deg);
+        if score > 1.15 * initial {
+            tracing::info!(initial, score, "rotation search moved the start");
+            t = best;
+            searched = true;
+        }
+    }
+    let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
+    let mut iterations = 0;
+    let mut converged = false;
+    let n_gates = s.thresholds_px.len();
+    for (gi, &gate) in s.thresholds_px.iter().enumerate() {
+        progress(&format!("solving, gate {gate} px"), 0.4 + 0.6 * gi as f64 / n_gates as f64);
+        for _ in 0..4 {
+            let m = find_matches(points, &t, &proj, &index, s, gate, occl);
+            iterations += 1;
+            if m.len() < s.min_matches {
+                break;
+            }
+            let (t_new, small) = levenberg_marquardt(&m, &t, &proj, s);
+            let change =
+                (t_new.rotation.angle_to(&t.rotation), (t_new.translation.vector - t.translation.vector).norm());
+            t = t_new;
+            converged = small || (change.0 < 1e-6 && change.1 < 1e-5);
+            if change.0 < 2e-5 && change.1 < 2e-4 {
+                break;
+            }
+        }
+    }
+    let gate = *s.thresholds_px.last().unwrap_or(&2.0);
+    let m = find_matches(points, &t, &proj, &index, s, gate, occl);
+    if m.len() < s.min_matches {
+        return Err(CalibError::Solver {
+            reason: format!(
+                "{} matches at the final {gate} px gate (need ≥ {}): the edges do not agree",
+                m.len(),
+                s.min_matches
+            ),
+        });
+    }
+    let (covariance, rmse) = statistics(&m, &t, &proj, s);
+    let mg = m.iter().filter(|x| x.kind == EdgeKind::Geometric).count();
+    progress("done", 1.0);
+    Ok(CalibResult {
+        t_camera_lidar: t,
+        converged: converged && rmse.is_finite() && rmse < 0.5 * gate,
+        rmse_px: rmse,
+        matched_points: m.len(),
+        matched_geometric: mg,
+        matched_intensity: m.len() - mg,
+        lidar_edges: points.len(),
+        geometric_edges: features.geometric,
+        intensity_edges: features.intensity,
+        image_edges: edges.map.points.len(),
+        covariance,
+        rotation_searched: searched,
+        iterations,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_jacobian_matches_finite_differences() {
+        let c = CameraIntrinsics {
+            width: 640,
+            height: 480,
+            fx: 615.0,
+            fy: 616.0,
+            cx: 320.0,
+            cy: 240.0,
+            distortion: [-0.05, 0.06, 0.0008, -0.0004, -0.02],
+        };
+        let p = Projector::new(&c);
+        let x = Vector3::new(0.4, -0.3, 1.7);
+        let (uv, j) = p.project_jac(&x).unwrap();
+        let want = c.project(&Point3::from(x)).unwrap();
+        assert!((uv - want).norm() < 1e-9);
+        for k in 0..3 {
+            let mut d = Vector3::zeros();
+            d[k] = 1e-6;
+            let num = (p.project(&(x + d)).unwrap() - p.project(&(x - d)).unwrap()) / 2e-6;
+            assert!((num - j.column(k)).norm() < 1e-4, "column {k}: {num} vs {}", j.column(k));
+        }
+    }
+}

@@ -1,0 +1,236 @@
+//! `humanoid calib lidar-camera` end to end on a synthetic scene (the simulator's LiDAR and camera with the true
+//! extrinsic), and its refusals: bad inputs give a clear error and never touch the output file.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use calib::Cloud;
+use calib::io;
+use hil_sim::sensors::{HeadCamera, Mid70, MotionSource, Scene, SensorsConfig, World};
+use kinematics::JointVector;
+use msgs::Stamp;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+struct Standing(Isometry3<f64>);
+impl MotionSource for Standing {
+    fn t_world_base(&self, _t: f64) -> Isometry3<f64> {
+        self.0
+    }
+    fn joints(&self, _t: f64) -> JointVector {
+        JointVector::ZERO
+    }
+}
+
+struct Files {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    truth: Isometry3<f64>,
+}
+
+/// The calibration corner seen for 5 s by the standing robot: cloud.pcd, image.png, cam.yaml, init.yaml (the truth
+/// turned by 2° and moved by 5 cm), truth.yaml.
+fn files() -> &'static Files {
+    static F: OnceLock<Files> = OnceLock::new();
+    F.get_or_init(|| {
+        let ws = humanoid_tests::workspace_root();
+        let world = World::load(&ws.join("config/worlds/calib_corner.toml")).expect("world");
+        let scene = Scene::new(&world);
+        let model = kinematics::default_model().expect("model");
+        let mut cfg = SensorsConfig::default();
+        cfg.camera.supersample = 2;
+        let foot = model.t_base_foot(kinematics::Side::Left, &JointVector::ZERO);
+        let base =
+            Isometry3::from_parts(Translation3::new(0.0, 0.0, -foot.translation.vector.z), UnitQuaternion::identity());
+        let lidar = Mid70::new(&cfg.lidar).expect("lidar");
+        let frames: Vec<msgs::LidarFrame> = (0..50)
+            .map(|k| lidar.scan(k, Stamp(0), &scene, &world, &Standing(base), &model.t_base_lidar(), 7))
+            .collect();
+        let cloud = Cloud::from_static_frames(&frames);
+        let cam = HeadCamera::new(&cfg.camera, &cfg.depth).expect("camera");
+        let f = cam.render(&scene, &world, &(base * model.t_base_camera(0.0, 0.0)), 0, 11, false);
+        let dir = tempfile::tempdir().expect("tmp");
+        let root = dir.path().to_path_buf();
+        io::write_pcd_binary(&root.join("cloud.pcd"), &cloud).expect("pcd");
+        let c = cam.intrinsics();
+        image::RgbImage::from_raw(c.width, c.height, f.rgb).expect("size").save(root.join("image.png")).expect("png");
+        std::fs::write(root.join("cam.yaml"), io::camera_yaml(c, "head_camera")).expect("yaml");
+        let truth = model.t_camera_lidar(0.0, 0.0);
+        let dr = UnitQuaternion::from_scaled_axis(Vector3::new(1.0, -1.0, 0.5).normalize() * 2f64.to_radians());
+        let init = Isometry3::from_parts(
+            (truth.translation.vector + Vector3::new(0.03, -0.03, 0.025)).into(),
+            dr * truth.rotation,
+        );
+        std::fs::write(root.join("init.yaml"), io::extrinsic_yaml(&init, "perturbed")).expect("init");
+        // A cloud with no planes: points scattered in a ball.
+        let mut noise = Cloud::default();
+        let mut s = 12345u64;
+        for _ in 0..20_000 {
+            let mut r = || {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+            };
+            noise.push_checked(3.0 + 4.0 * r(), 4.0 * r(), 4.0 * r(), 50.0);
+        }
+        io::write_pcd_binary(&root.join("noise.pcd"), &noise).expect("pcd");
+        image::GrayImage::from_pixel(c.width, c.height, image::Luma([128])).save(root.join("blank.png")).expect("png");
+        // An initial guess looking backwards: T_camera_lidar turned by 180° about the camera's y axis.
+        let back = Isometry3::from_parts(
+            truth.translation,
+            UnitQuaternion::from_axis_angle(&Vector3::y_axis(), std::f64::consts::PI) * truth.rotation,
+        );
+        std::fs::write(root.join("backwards.yaml"), io::extrinsic_yaml(&back, "wrong")).expect("yaml");
+        Files { _dir: dir, root, truth }
+    })
+}
+
+fn humanoid(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .current_dir(humanoid_tests::workspace_root())
+        .args(args)
+        .output()
+        .expect("humanoid runs")
+}
+
+fn p(f: &Files, name: &str) -> String {
+    f.root.join(name).to_string_lossy().into_owned()
+}
+
+#[test]
+fn calibrates_a_synthetic_scene_and_writes_yaml_json_and_overlay() {
+    let f = files();
+    let out = f.root.join("T_new.yaml");
+    let ov = f.root.join("overlay.png");
+    let o = humanoid(&[
+        "calib",
+        "lidar-camera",
+        "--cloud",
+        &p(f, "cloud.pcd"),
+        "--image",
+        &p(f, "image.png"),
+        "--intrinsics",
+        &p(f, "cam.yaml"),
+        "--init",
+        &p(f, "init.yaml"),
+        "--out",
+        &out.to_string_lossy(),
+        "--json",
+        "--overlay",
+        &ov.to_string_lossy(),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}\n{stdout}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    eprintln!("{j}");
+    assert_eq!(j["converged"], true);
+    for key in ["reprojection_rmse_px", "matched_points", "rotation_change_deg", "translation_change_m", "seconds"] {
+        assert!(j[key].is_number(), "{key} missing in {j}");
+    }
+    assert!(j["uncertainty"]["rotation_deg"][0].as_f64().is_some_and(|s| s > 0.0 && s < 0.05), "{j}");
+    // The change undoes the perturbation (2°, 4.9 cm).
+    let rc = j["rotation_change_deg"].as_f64().unwrap_or(0.0);
+    assert!((rc - 2.0).abs() < 0.1, "{rc}");
+    let t = io::read_extrinsic(&out).expect("output parses");
+    let (er, et) = (
+        t.rotation.angle_to(&f.truth.rotation).to_degrees(),
+        (t.translation.vector - f.truth.translation.vector).norm(),
+    );
+    assert!(er < 0.05 && et < 0.005, "{er}° {et} m from the truth");
+    let pic = image::open(&ov).expect("overlay is a PNG");
+    assert_eq!(pic.width(), 2 * 640);
+}
+
+fn assert_refused(args: &[&str], want: &str) {
+    let f = files();
+    let out = f.root.join(format!("kept_{}.yaml", want.len()));
+    std::fs::write(&out, "T_camera_lidar: {translation: [1, 2, 3], rotation: [0, 0, 0, 1]}\n").expect("old file");
+    let before = std::fs::read(&out).expect("read");
+    let mut all: Vec<&str> = vec!["calib", "lidar-camera"];
+    all.extend_from_slice(args);
+    let o_str = out.to_string_lossy().into_owned();
+    all.extend_from_slice(&["--out", &o_str]);
+    let o = humanoid(&all);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "should fail: {err}");
+    assert!(err.contains(want), "error should mention {want:?}: {err}");
+    assert_eq!(std::fs::read(&out).expect("read"), before, "the old calibration file was touched");
+    let leftovers: Vec<_> = std::fs::read_dir(&f.root)
+        .expect("dir")
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+#[test]
+fn an_image_without_edges_is_refused() {
+    let f = files();
+    assert_refused(
+        &[
+            "--cloud",
+            &p(f, "cloud.pcd"),
+            "--image",
+            &p(f, "blank.png"),
+            "--intrinsics",
+            &p(f, "cam.yaml"),
+            "--init",
+            &p(f, "init.yaml"),
+        ],
+        "image:",
+    );
+}
+
+#[test]
+fn a_cloud_without_planes_is_refused() {
+    let f = files();
+    assert_refused(
+        &[
+            "--cloud",
+            &p(f, "noise.pcd"),
+            "--image",
+            &p(f, "image.png"),
+            "--intrinsics",
+            &p(f, "cam.yaml"),
+            "--init",
+            &p(f, "init.yaml"),
+        ],
+        "cloud:",
+    );
+}
+
+#[test]
+fn an_initial_guess_that_sees_nothing_is_refused() {
+    let f = files();
+    assert_refused(
+        &[
+            "--cloud",
+            &p(f, "cloud.pcd"),
+            "--image",
+            &p(f, "image.png"),
+            "--intrinsics",
+            &p(f, "cam.yaml"),
+            "--init",
+            &p(f, "backwards.yaml"),
+        ],
+        "initial extrinsic",
+    );
+}
+
+#[test]
+fn unreadable_inputs_name_the_file() {
+    let f = files();
+    let missing = Path::new("/nonexistent/cloud.pcd").to_string_lossy().into_owned();
+    assert_refused(
+        &[
+            "--cloud",
+            &missing,
+            "--image",
+            &p(f, "image.png"),
+            "--intrinsics",
+            &p(f, "cam.yaml"),
+            "--init",
+            &p(f, "init.yaml"),
+        ],
+        "/nonexistent/cloud.pcd",
+    );
+}
