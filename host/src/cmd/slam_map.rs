@@ -1,9 +1,551 @@
-//! (being built)
-use anyhow::Result;
+//! `humanoid slam map`: the Gaussian splatting map from a recording (the humanoid paper §3).
+//!
+//! The recording is streamed in log order. The camera pose prior is the odometry's `T_world_base` (the
+//! LiDAR-inertial odometry run here, or a TUM trajectory given with `--poses`) interpolated to the image's stamp,
+//! through the head chain at that time (`/joint_states` → kinematics) and `/tf_static`'s head → camera:
+//! `T_world_camera = T_world_base · T_base_head(q_head) · T_head_camera`. `D_real` is the odometry's local map
+//! (`map_points_near`; with `--poses`, the last second of LiDAR frames put into the world at each point's time)
+//! projected into that camera. An image waits until a LiDAR frame ends after it, so the prior is interpolated, not
+//! extrapolated. Every n-th image is held out (tracked, not mapped) and rendered to `heldout/<stamp_ns>.png`.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use kinematics::{Joint, RobotModel};
+use msgs::convert::{pose_from_ros, stamp_of, transform_from_ros};
+use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
+use msgs::{CameraIntrinsics, Image, ImuSample, JointStateSample, LidarFrame, McapReader, Stamp, Trajectory};
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
+use serde_json::{Value, json};
+use slam::gs::{Frame, GsConfig, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
 
 #[derive(Debug, clap::Args)]
-pub struct MapArgs {}
+pub struct MapArgs {
+    /// The recording (MCAP, ROS 2 profile): /camera/image_raw, /camera/camera_info, /lidar/points, /imu/data,
+    /// /joint_states, /tf_static (and /ground_truth/odom, used only to report pose errors).
+    #[arg(long)]
+    bag: PathBuf,
+    /// Output folder: map.ply, heldout/<stamp_ns>.png, summary.json.
+    #[arg(long)]
+    out_dir: PathBuf,
+    /// Every n-th camera frame is held out: tracked, never mapped, rendered and scored (0 = none).
+    #[arg(long, default_value_t = 8)]
+    holdout_every: usize,
+    /// Image scale (0.5 = half resolution).
+    #[arg(long, default_value_t = 1.0)]
+    scale: f64,
+    /// Map parameters (default: config/gs.toml if present, else built-in defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Robot model (head chain).
+    #[arg(long, default_value = "config/robot.toml")]
+    robot: PathBuf,
+    /// Odometry parameters (default: config/lio.toml if present).
+    #[arg(long)]
+    lio_config: Option<PathBuf>,
+    /// Use this TUM trajectory of T_world_base (e.g. from `humanoid slam odom`) as the prior instead of running
+    /// the odometry.
+    #[arg(long)]
+    poses: Option<PathBuf>,
+    /// Table 5 ablation: no odometry prior (constant-velocity prediction, 60 tracking iterations).
+    #[arg(long)]
+    no_odometry: bool,
+    /// Table 5 ablation: λ1, λ2 not scaled by σ(x).
+    #[arg(long)]
+    no_adaptive_weight: bool,
+    /// Run the full method and both ablations and print Table 5.
+    #[arg(long)]
+    ablations: bool,
+    /// Stop after this many camera frames.
+    #[arg(long)]
+    max_frames: Option<usize>,
+    /// Print the summary as JSON (no progress bar).
+    #[arg(long)]
+    json: bool,
+}
 
-pub fn run(_args: &MapArgs) -> Result<()> {
-    anyhow::bail!("not built yet")
+/// What the first pass finds in the recording.
+struct BagInfo {
+    intrinsics: CameraIntrinsics,
+    t_head_camera: Isometry3<f64>,
+    t_base_lidar: Isometry3<f64>,
+    t_base_imu: Isometry3<f64>,
+    /// (stamp, pan, tilt).
+    head: Vec<(Stamp, f64, f64)>,
+    truth: Option<Trajectory>,
+    images: usize,
+}
+
+fn scan_bag(path: &Path, model: &RobotModel) -> Result<BagInfo> {
+    let mut info = BagInfo {
+        intrinsics: CameraIntrinsics { width: 0, height: 0, fx: 0.0, fy: 0.0, cx: 0.0, cy: 0.0, distortion: [0.0; 5] },
+        t_head_camera: model.t_head_camera(),
+        t_base_lidar: model.t_base_lidar(),
+        t_base_imu: model.t_base_imu(),
+        head: Vec::new(),
+        truth: None,
+        images: 0,
+    };
+    let mut have_info = false;
+    let mut truth = Trajectory::new("world", "base");
+    for m in McapReader::open(path)? {
+        let m = m?;
+        match m.topic.as_str() {
+            "/camera/camera_info" if !have_info => {
+                let ci: sensor_msgs::CameraInfo = m.decode()?;
+                info.intrinsics = CameraIntrinsics::from_camera_info(&ci)?;
+                have_info = true;
+            }
+            "/camera/image_raw" => info.images += 1,
+            "/tf_static" => {
+                let tf: tf2_msgs::TFMessage = m.decode()?;
+                for t in &tf.transforms {
+                    let x = transform_from_ros(&t.transform);
+                    match (t.header.frame_id.as_str(), t.child_frame_id.as_str()) {
+                        ("head", "camera") => info.t_head_camera = x,
+                        ("base", "lidar") => info.t_base_lidar = x,
+                        ("base", "imu") => info.t_base_imu = x,
+                        _ => {}
+                    }
+                }
+            }
+            "/joint_states" => {
+                let js = JointStateSample::from_ros(&m.decode::<sensor_msgs::JointState>()?)?;
+                if let (Some(p), Some(t)) =
+                    (js.position_of(Joint::HeadPan.name()), js.position_of(Joint::HeadTilt.name()))
+                {
+                    info.head.push((js.stamp, p, t));
+                }
+            }
+            "/ground_truth/odom" => {
+                let o: nav_msgs::Odometry = m.decode()?;
+                truth.push(stamp_of(&o.header), pose_from_ros(&o.pose.pose));
+            }
+            _ => {}
+        }
+    }
+    if !have_info {
+        bail!("{}: no /camera/camera_info message", path.display());
+    }
+    info.head.sort_by_key(|h| h.0);
+    info.truth = (!truth.is_empty()).then_some(truth);
+    Ok(info)
+}
+
+/// Head pan and tilt at `t`, linear between the joint-state samples (held at the ends; 0 with none).
+fn head_at(head: &[(Stamp, f64, f64)], t: Stamp) -> (f64, f64) {
+    let i = head.partition_point(|h| h.0 <= t);
+    match (i.checked_sub(1).and_then(|k| head.get(k)), head.get(i)) {
+        (Some(a), Some(b)) => {
+            let s = (t - a.0) as f64 / ((b.0 - a.0) as f64).max(1.0);
+            (a.1 + s * (b.1 - a.1), a.2 + s * (b.2 - a.2))
+        }
+        (Some(a), None) => (a.1, a.2),
+        (None, Some(b)) => (b.1, b.2),
+        (None, None) => (0.0, 0.0),
+    }
+}
+
+/// A TUM trajectory (`t x y z qx qy qz qw`, seconds).
+fn read_tum(path: &Path) -> Result<Trajectory> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut tr = Trajectory::new("world", "base");
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|s| s.parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("{}:{}: not numbers", path.display(), n + 1))?;
+        if v.len() != 8 || v.iter().any(|x| !x.is_finite()) {
+            bail!("{}:{}: expected 8 finite numbers `t x y z qx qy qz qw`", path.display(), n + 1);
+        }
+        let q = Quaternion::new(v[7], v[4], v[5], v[6]);
+        if q.norm() < 1e-6 {
+            bail!("{}:{}: zero quaternion", path.display(), n + 1);
+        }
+        let pose = Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), UnitQuaternion::from_quaternion(q));
+        if !tr.push(Stamp::from_secs_f64(v[0]), pose) {
+            bail!("{}:{}: time does not increase", path.display(), n + 1);
+        }
+    }
+    if tr.len() < 2 {
+        bail!("{}: fewer than two poses", path.display());
+    }
+    Ok(tr)
+}
+
+/// Where the prior and `D_real` come from.
+enum Prior {
+    Odometry(Box<slam::lio::Lio>),
+    /// A given trajectory and a window of LiDAR frames in the world.
+    Poses {
+        traj: Trajectory,
+        window: VecDeque<(Stamp, Vec<Point3<f32>>)>,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Variant {
+    Full,
+    NoOdometry,
+    NoAdaptiveWeight,
+}
+
+impl Variant {
+    fn label(self) -> &'static str {
+        match self {
+            Variant::Full => "Full method",
+            Variant::NoOdometry => "Without LiDAR odometry",
+            Variant::NoAdaptiveWeight => "Without adaptive weight",
+        }
+    }
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn write_png(path: &Path, w: usize, h: usize, rgb: &[f32]) -> Result<()> {
+    let img = image::RgbImage::from_raw(w as u32, h as u32, Frame::rgb8(rgb)).context("image size")?;
+    let tmp = path.with_extension("png.tmp");
+    img.save_with_format(&tmp, image::ImageFormat::Png).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))?;
+    Ok(())
+}
+
+fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    let d = a.inverse() * b;
+    (d.translation.vector.norm(), d.rotation.angle())
+}
+
+fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar) -> Result<Value> {
+    let model = RobotModel::load(&a.robot).with_context(|| format!("loading {}", a.robot.display()))?;
+    let mut cfg = match &a.config {
+        Some(p) => GsConfig::load(p)?,
+        None if Path::new("config/gs.toml").exists() => GsConfig::load(Path::new("config/gs.toml"))?,
+        None => GsConfig::default(),
+    };
+    if variant == Variant::NoAdaptiveWeight {
+        cfg.adaptive_weight = false;
+    }
+    let opts = PipelineOptions {
+        holdout_every: a.holdout_every,
+        use_prior: variant != Variant::NoOdometry,
+        ..PipelineOptions::default()
+    };
+    if !(a.scale > 0.0 && a.scale <= 4.0) {
+        bail!("--scale {} must be in (0, 4]", a.scale);
+    }
+    let info = scan_bag(&a.bag, &model)?;
+    let camera = PinholeCamera::from_intrinsics(&info.intrinsics, a.scale);
+    let mut slam = GsSlam::new(cfg.clone(), opts, Renderer::new(camera));
+    let heldout_dir = out_dir.join("heldout");
+    std::fs::create_dir_all(&heldout_dir).with_context(|| format!("creating {}", heldout_dir.display()))?;
+
+    let mut prior = match &a.poses {
+        Some(p) => Prior::Poses { traj: read_tum(p)?, window: VecDeque::new() },
+        None => {
+            let lio_cfg = match &a.lio_config {
+                Some(p) => slam::lio::LioConfig::load(p)?,
+                None if Path::new("config/lio.toml").exists() => {
+                    slam::lio::LioConfig::load(Path::new("config/lio.toml"))?
+                }
+                None => slam::lio::LioConfig::default(),
+            };
+            let ext = slam::lio::Extrinsics { t_base_imu: info.t_base_imu, t_base_lidar: info.t_base_lidar };
+            Prior::Odometry(Box::new(slam::lio::Lio::new(lio_cfg, ext)?))
+        }
+    };
+    let mut odom = Trajectory::new("world", "base");
+    let mut ms_odometry = Vec::new();
+    let mut pending: VecDeque<Image> = VecDeque::new();
+    let mut latest: Option<Stamp> = None;
+
+    #[derive(Default)]
+    struct Acc {
+        frames: usize,
+        heldout: usize,
+        skipped: usize,
+        psnr: Vec<f64>,
+        ssim: Vec<f64>,
+        ms_track: Vec<f64>,
+        ms_map: Vec<f64>,
+        err_prior: Vec<(f64, f64)>,
+        err_tracked: Vec<(f64, f64)>,
+        align: Option<Isometry3<f64>>,
+    }
+    let mut acc = Acc::default();
+    let max_frames = a.max_frames.unwrap_or(usize::MAX);
+
+    let mut process = |img: &Image, prior: &Prior, odom: &Trajectory, acc: &mut Acc| -> Result<()> {
+        if acc.frames >= max_frames {
+            return Ok(());
+        }
+        let traj = match prior {
+            Prior::Odometry(_) => odom,
+            Prior::Poses { traj, .. } => traj,
+        };
+        let Some(t_wb) = traj.at(img.stamp) else {
+            acc.skipped += 1;
+            return Ok(());
+        };
+        let (pan, tilt) = head_at(&info.head, img.stamp);
+        let t_base_camera = model.t_base_head(pan, tilt) * info.t_head_camera;
+        let t_wc = t_wb * t_base_camera;
+        let t_cw = t_wc.inverse();
+        let points: Vec<Point3<f32>> = match prior {
+            Prior::Odometry(lio) => lio.map_points_near(&Point3::from(t_wc.translation.vector), cfg.depth_radius_m),
+            Prior::Poses { window, .. } => window.iter().flat_map(|(_, p)| p.iter().copied()).collect(),
+        };
+        let depth = project_depth(&points, &t_cw, &camera, cfg.depth_splat_px);
+        let rgb = rectify_rgb(img, &info.intrinsics, &camera)?;
+        let frame = Frame { stamp_ns: img.stamp.nanos(), rgb, depth, camera };
+        let rep = slam.process(&frame, &t_wc);
+        acc.frames += 1;
+        if let Some(tr) = &rep.track {
+            acc.ms_track.push(tr.ms);
+        }
+        if rep.map.is_some() {
+            acc.ms_map.push(rep.ms_mapping);
+        }
+        if rep.heldout {
+            acc.heldout += 1;
+        }
+        if let Some(gt) = info.truth.as_ref().and_then(|t| t.at(img.stamp)) {
+            let gt_wc = gt * t_base_camera;
+            // The odometry's world is its own (gravity-aligned at the start): align at the first frame.
+            let align = *acc.align.get_or_insert_with(|| gt_wc * rep.t_world_camera.inverse());
+            if acc.frames > 1 {
+                acc.err_prior.push(pose_error(&(align * rep.t_world_camera_initial), &gt_wc));
+                acc.err_tracked.push(pose_error(&(align * rep.t_world_camera), &gt_wc));
+            }
+        }
+        bar.inc(1);
+        Ok(())
+    };
+
+    let t_start = Instant::now();
+    for m in McapReader::open(&a.bag)? {
+        if acc.frames >= max_frames {
+            break;
+        }
+        let m = m?;
+        match m.topic.as_str() {
+            "/imu/data" => {
+                if let Prior::Odometry(lio) = &mut prior {
+                    lio.push_imu(&ImuSample::from_ros(&m.decode::<sensor_msgs::Imu>()?));
+                }
+            }
+            "/lidar/points" => {
+                let f = LidarFrame::from_pointcloud2(&m.decode::<sensor_msgs::PointCloud2>()?)?;
+                let end = f.time_span().map_or(f.stamp, |s| s.1);
+                match &mut prior {
+                    Prior::Odometry(lio) => match lio.push_lidar(&f) {
+                        Ok(Some(o)) => {
+                            odom.push(o.stamp, o.t_world_base);
+                            ms_odometry.push(o.ms_total);
+                            latest = Some(o.stamp);
+                        }
+                        Ok(None) => {}
+                        Err(e) => tracing::warn!("{e}"),
+                    },
+                    Prior::Poses { traj, window } => {
+                        let pts: Vec<Point3<f32>> = f
+                            .points
+                            .iter()
+                            .enumerate()
+                            .filter_map(|(i, p)| {
+                                let t = f.point_stamp(i)?;
+                                let pose = traj.at(t)? * info.t_base_lidar;
+                                (p.tag & 0x03 == 0 && p.position().coords.norm() > 0.1)
+                                    .then(|| (pose * p.position()).cast())
+                            })
+                            .collect();
+                        window.push_back((end, pts));
+                        while window.front().is_some_and(|w| end - w.0 > 1_000_000_000) {
+                            window.pop_front();
+                        }
+                        latest = Some(end);
+                    }
+                }
+                while let Some(img) = pending.front() {
+                    if latest.is_none_or(|l| img.stamp > l) {
+                        break;
+                    }
+                    let img = pending.pop_front().context("pending image")?;
+                    process(&img, &prior, &odom, &mut acc)?;
+                }
+            }
+            "/camera/image_raw" => pending.push_back(Image::from_ros(&m.decode::<sensor_msgs::Image>()?)?),
+            _ => {}
+        }
+    }
+    for img in std::mem::take(&mut pending) {
+        process(&img, &prior, &odom, &mut acc)?;
+    }
+    let wall_s = t_start.elapsed().as_secs_f64();
+    if acc.frames == 0 {
+        bail!("no camera frame had a prior pose (odometry not initialised, or --poses does not cover the images)");
+    }
+
+    for e in slam.evaluate_heldout() {
+        acc.psnr.push(e.psnr_db);
+        acc.ssim.extend(e.ssim);
+        write_png(&heldout_dir.join(format!("{}.png", e.stamp_ns)), camera.width, camera.height, &e.render)?;
+    }
+    let map_path = out_dir.join("map.ply");
+    slam::gs::ply::write_ply(&slam.mapper.gaussians, &map_path)?;
+    let ms_odo = if a.poses.is_some() { 0.0 } else { mean(&ms_odometry).unwrap_or(0.0) };
+    let ms_track = mean(&acc.ms_track).unwrap_or(0.0);
+    let ms_map = mean(&acc.ms_map).unwrap_or(0.0);
+    let errs = |v: &[(f64, f64)]| {
+        json!({
+            "trans_cm": mean(&v.iter().map(|e| e.0 * 100.0).collect::<Vec<_>>()),
+            "rot_deg": mean(&v.iter().map(|e| e.1.to_degrees()).collect::<Vec<_>>()),
+        })
+    };
+    Ok(json!({
+        "variant": variant.label(),
+        "prior": match (variant, a.poses.is_some()) {
+            (Variant::NoOdometry, _) => "none (constant velocity)",
+            (_, true) => "poses (TUM)",
+            _ => "odometry",
+        },
+        "adaptive_weight": cfg.adaptive_weight,
+        "tracking_iterations": if variant == Variant::NoOdometry { slam.opts.no_prior_iterations } else { cfg.track.iterations },
+        "resolution": [camera.width, camera.height],
+        "frames": acc.frames,
+        "heldout_frames": acc.heldout,
+        "mapped_frames": acc.ms_map.len(),
+        "skipped_frames": acc.skipped + pending.len(),
+        "psnr_db": mean(&acc.psnr),
+        "ssim": mean(&acc.ssim),
+        "lpips": Value::Null,
+        "gaussians": slam.mapper.gaussians.len(),
+        "keyframes": slam.mapper.keyframes.len(),
+        "ms_odometry_per_frame": ms_odo,
+        "ms_tracking_per_frame": ms_track,
+        "ms_mapping_per_frame": ms_map,
+        "table4_s_per_frame": {
+            "lidar_inertial_odometry": ms_odo / 1e3,
+            "gradient_tracking": ms_track / 1e3,
+            "map_update": ms_map / 1e3,
+            "total": (ms_odo + ms_track + ms_map) / 1e3,
+        },
+        "pose_error_vs_truth": info.truth.as_ref().map(|_| json!({
+            "prior": errs(&acc.err_prior),
+            "tracked": errs(&acc.err_tracked),
+        })),
+        "wall_s": wall_s,
+        "map": map_path.display().to_string(),
+        "heldout_dir": heldout_dir.display().to_string(),
+    }))
+}
+
+fn fmt_opt(v: &Value, digits: usize) -> String {
+    v.as_f64().map_or("n/a".into(), |x| format!("{x:.digits$}"))
+}
+
+pub fn run(a: &MapArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out_dir).with_context(|| format!("creating {}", a.out_dir.display()))?;
+    let show = !a.json && std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let variants: Vec<Variant> = if a.ablations {
+        vec![Variant::NoOdometry, Variant::NoAdaptiveWeight, Variant::Full]
+    } else if a.no_odometry {
+        vec![Variant::NoOdometry]
+    } else if a.no_adaptive_weight {
+        vec![Variant::NoAdaptiveWeight]
+    } else {
+        vec![Variant::Full]
+    };
+    let mut results = Vec::new();
+    for v in &variants {
+        let bar = if show { ProgressBar::new(0) } else { ProgressBar::hidden() };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames {msg} (ETA {eta})",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_message(v.label());
+        let dir =
+            if a.ablations { a.out_dir.join(v.label().to_lowercase().replace(' ', "_")) } else { a.out_dir.clone() };
+        if show {
+            let model = RobotModel::load(&a.robot).with_context(|| format!("loading {}", a.robot.display()))?;
+            let n = scan_bag(&a.bag, &model)?.images;
+            bar.set_length(a.max_frames.map_or(n, |m| m.min(n)) as u64);
+        }
+        let r = run_variant(a, *v, &dir, &bar)?;
+        bar.finish_and_clear();
+        results.push(r);
+    }
+    let summary = if a.ablations { json!({ "ablations": results }) } else { results.pop().unwrap_or(Value::Null) };
+    let text = serde_json::to_string_pretty(&summary)?;
+    let path = a.out_dir.join("summary.json");
+    let tmp = a.out_dir.join("summary.json.tmp");
+    std::fs::write(&tmp, &text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path)?;
+    if a.json {
+        println!("{text}");
+        return Ok(());
+    }
+    let rows: Vec<&Value> = match summary.get("ablations") {
+        Some(Value::Array(v)) => v.iter().collect(),
+        _ => vec![&summary],
+    };
+    println!("Table 5 (held-out frames; LPIPS needs network weights not available here)");
+    println!("| Method | PSNR | SSIM | LPIPS |\n|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {} | {} | n/a |",
+            r["variant"].as_str().unwrap_or("?"),
+            fmt_opt(&r["psnr_db"], 2),
+            fmt_opt(&r["ssim"], 3)
+        );
+    }
+    println!("\nTable 4 (per-frame time, s; {} cores)", rayon::current_num_threads());
+    println!("| Module | Time per frame (s) |\n|---|---|");
+    for r in &rows {
+        let t = &r["table4_s_per_frame"];
+        println!(
+            "| {}: LiDAR-inertial odometry | {} |",
+            r["variant"].as_str().unwrap_or("?"),
+            fmt_opt(&t["lidar_inertial_odometry"], 3)
+        );
+        println!(
+            "| {}: Gradient tracking ({} it.) | {} |",
+            r["variant"].as_str().unwrap_or("?"),
+            r["tracking_iterations"],
+            fmt_opt(&t["gradient_tracking"], 3)
+        );
+        println!("| {}: Map update | {} |", r["variant"].as_str().unwrap_or("?"), fmt_opt(&t["map_update"], 3));
+        println!("| {}: Total | {} |", r["variant"].as_str().unwrap_or("?"), fmt_opt(&t["total"], 3));
+    }
+    for r in &rows {
+        println!(
+            "\n{}: {} frames ({} held out), {} Gaussians -> {}",
+            r["variant"].as_str().unwrap_or("?"),
+            r["frames"],
+            r["heldout_frames"],
+            r["gaussians"],
+            r["map"].as_str().unwrap_or("?")
+        );
+        if let Some(e) = r.get("pose_error_vs_truth").filter(|e| !e.is_null()) {
+            println!(
+                "  camera pose error vs truth: prior {} cm / {} deg, tracked {} cm / {} deg",
+                fmt_opt(&e["prior"]["trans_cm"], 2),
+                fmt_opt(&e["prior"]["rot_deg"], 3),
+                fmt_opt(&e["tracked"]["trans_cm"], 2),
+                fmt_opt(&e["tracked"]["rot_deg"], 3)
+            );
+        }
+    }
+    Ok(())
 }

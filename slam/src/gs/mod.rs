@@ -1,1 +1,286 @@
-//! The 3D Gaussian splatting map: isotropic Gaussians, tile renderer with analytic gradients, tracking, mapping.
+//! The 3D Gaussian splatting map (the humanoid paper §3.2, §3.4–3.6): isotropic Gaussians, a tile renderer with
+//! analytic gradients, gradient tracking of the camera pose, and mapping (densify, optimise, prune, keyframes).
+//!
+//! - [`model`]: the map, structure-of-arrays (one contiguous array per parameter, ready to upload to a GPU).
+//! - [`render`]: projection (Eq. 9), front-to-back compositing of colour, depth and silhouette (Eq. 10–12) in
+//!   4×4 tiles with early termination, and the backward pass to every Gaussian parameter and the camera pose.
+//! - [`loss`]: the image-gradient losses (Eq. 16–17), L1 terms and the differentiable SSIM (Eq. 22).
+//! - [`frame`]: camera frames as the map sees them (rectified RGB, dense depth `D_real` projected from LiDAR points).
+//! - [`track`]: pose refinement from the odometry prior (Eq. 18, Adam on se(3)).
+//! - [`map`]: the map update (Eq. 19–25): keyframes, densification (r = D/f), pruning, adaptive weight σ(x).
+//! - [`pipeline`]: one frame through tracking and mapping (or held out and rendered), the Table 5 ablations.
+//! - [`ply`]: the common 3DGS PLY layout.
+//!
+//! Cameras are pinhole in the optical frame (z forward, x right, y down); pixel centres at integer coordinates.
+//! Poses are `T_camera_world` inside the renderer (it maps world points into the camera) and `T_world_camera` at the
+//! API, as everywhere else in the project.
+
+pub mod frame;
+pub mod loss;
+pub mod map;
+pub mod model;
+pub mod pipeline;
+pub mod ply;
+pub mod render;
+pub mod track;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub use frame::{Frame, PinholeCamera, project_depth, rectify_rgb};
+pub use map::{Keyframe, MapStats, Mapper};
+pub use model::Gaussians;
+pub use pipeline::{FrameReport, GsSlam, HeldoutEval, PipelineOptions};
+pub use render::{PoseGrad, RenderOutput, Renderer};
+pub use track::{TrackResult, track};
+
+/// Errors of the Gaussian map, naming the input and the value at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum GsError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {message}")]
+    Toml { path: PathBuf, message: String },
+    #[error("{path}: `{key}` = {value}: {reason}")]
+    Config { path: PathBuf, key: String, value: String, reason: String },
+    #[error("frame {what}: {reason}")]
+    Frame { what: String, reason: String },
+}
+
+/// Tracking parameters (§3.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackConfig {
+    /// Gradient steps from the odometry prior (the paper: ≈10).
+    pub iterations: usize,
+    /// Adam step sizes on the se(3) increment: translation (m), rotation (rad).
+    pub lr_translation: f64,
+    pub lr_rotation: f64,
+    /// Pixels take part where the rendered silhouette exceeds this (the mask S of Eq. 18).
+    pub silhouette_threshold: f32,
+    /// Extra L1 terms on depth and colour (0 = the paper's gradient losses only).
+    pub w_depth_l1: f32,
+    pub w_rgb_l1: f32,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        TrackConfig {
+            iterations: 10,
+            lr_translation: 0.002,
+            lr_rotation: 0.002,
+            silhouette_threshold: 0.99,
+            w_depth_l1: 0.0,
+            w_rgb_l1: 0.0,
+        }
+    }
+}
+
+/// Mapping parameters (§3.5–3.6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MapConfig {
+    /// Gradient steps per mapped frame, spread over the current frame and the selected keyframes.
+    pub iterations: usize,
+    /// α of Eq. 23 (opacity regularisation) and β (SSIM term).
+    pub alpha_opacity: f32,
+    pub beta_ssim: f32,
+    /// τ of Eq. 20: the opacity regulariser's target and the pruning threshold.
+    pub tau_opacity: f32,
+    /// Extra L1 terms on depth and colour: the gradient losses alone do not fix absolute colour or depth.
+    pub w_depth_l1: f32,
+    pub w_rgb_l1: f32,
+    /// Adam step sizes (SplaTAM's values scaled for few iterations).
+    pub lr_means: f32,
+    pub lr_colors: f32,
+    pub lr_opacity: f32,
+    pub lr_log_radius: f32,
+    /// Opacity of a new Gaussian (the paper: "a default mid-level value").
+    pub init_opacity: f32,
+    /// New Gaussians where the silhouette is below this ...
+    pub densify_silhouette: f32,
+    /// ... or where the map's depth lies behind the measured one by more than this many median depth errors.
+    pub densify_depth_factor: f32,
+    /// One new Gaussian every `densify_stride` pixels each way (1 = per pixel as SplaTAM; its radius grows with it).
+    pub densify_stride: usize,
+    /// Every n-th mapped frame becomes a keyframe.
+    pub keyframe_every: usize,
+    /// Gaussians larger than this fraction of their distance to the camera are pruned (floaters).
+    pub max_radius_fraction: f32,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        MapConfig {
+            iterations: 24,
+            alpha_opacity: 0.01,
+            beta_ssim: 0.5,
+            tau_opacity: 0.005,
+            w_depth_l1: 1.0,
+            w_rgb_l1: 1.0,
+            lr_means: 0.0005,
+            lr_colors: 0.01,
+            lr_opacity: 0.05,
+            lr_log_radius: 0.005,
+            init_opacity: 0.5,
+            densify_silhouette: 0.5,
+            densify_depth_factor: 50.0,
+            densify_stride: 1,
+            keyframe_every: 3,
+            max_radius_fraction: 0.1,
+        }
+    }
+}
+
+/// The whole configuration (`config/gs.toml`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GsConfig {
+    /// λ1 (depth-gradient) and λ2 (RGB-gradient) of Eq. 18–19.
+    pub lambda_depth: f32,
+    pub lambda_rgb: f32,
+    /// Scale λ1, λ2 by σ(x) and 1 − σ(x) with x the valid-depth fraction (Eq. 25).
+    pub adaptive_weight: bool,
+    /// Points of the odometry's local map within this radius of the camera make `D_real`.
+    pub depth_radius_m: f64,
+    /// Each projected LiDAR point fills a square of this many pixels a side (the local map is sparser than pixels).
+    pub depth_splat_px: usize,
+    pub track: TrackConfig,
+    pub map: MapConfig,
+}
+
+impl Default for GsConfig {
+    fn default() -> Self {
+        GsConfig {
+            lambda_depth: 1.0,
+            lambda_rgb: 1.0,
+            adaptive_weight: true,
+            depth_radius_m: 12.0,
+            depth_splat_px: 2,
+            track: TrackConfig::default(),
+            map: MapConfig::default(),
+        }
+    }
+}
+
+impl GsConfig {
+    pub fn load(path: &Path) -> Result<GsConfig, GsError> {
+        let text = std::fs::read_to_string(path).map_err(|source| GsError::Io { path: path.into(), source })?;
+        GsConfig::from_toml_str(&text, path)
+    }
+
+    pub fn from_toml_str(text: &str, source: &Path) -> Result<GsConfig, GsError> {
+        let cfg: GsConfig =
+            toml::from_str(text).map_err(|e| GsError::Toml { path: source.into(), message: e.to_string() })?;
+        cfg.validate(source)?;
+        Ok(cfg)
+    }
+
+    /// Checks every value a run depends on; the error names the key.
+    pub fn validate(&self, source: &Path) -> Result<(), GsError> {
+        let bad = |key: &str, value: String, reason: &str| GsError::Config {
+            path: source.into(),
+            key: key.into(),
+            value,
+            reason: reason.into(),
+        };
+        let nonneg = [
+            ("lambda_depth", self.lambda_depth),
+            ("lambda_rgb", self.lambda_rgb),
+            ("track.w_depth_l1", self.track.w_depth_l1),
+            ("track.w_rgb_l1", self.track.w_rgb_l1),
+            ("map.alpha_opacity", self.map.alpha_opacity),
+            ("map.beta_ssim", self.map.beta_ssim),
+            ("map.w_depth_l1", self.map.w_depth_l1),
+            ("map.w_rgb_l1", self.map.w_rgb_l1),
+            ("map.lr_means", self.map.lr_means),
+            ("map.lr_colors", self.map.lr_colors),
+            ("map.lr_opacity", self.map.lr_opacity),
+            ("map.lr_log_radius", self.map.lr_log_radius),
+            ("map.densify_depth_factor", self.map.densify_depth_factor),
+        ];
+        for (k, v) in nonneg {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(k, v.to_string(), "must be finite and ≥ 0"));
+            }
+        }
+        for (k, v) in [
+            ("track.silhouette_threshold", self.track.silhouette_threshold),
+            ("map.densify_silhouette", self.map.densify_silhouette),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(bad(k, v.to_string(), "must be in [0, 1]"));
+            }
+        }
+        for (k, v) in [
+            ("map.tau_opacity", self.map.tau_opacity),
+            ("map.init_opacity", self.map.init_opacity),
+            ("map.max_radius_fraction", self.map.max_radius_fraction),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return Err(bad(k, v.to_string(), "must be in (0, 1)"));
+            }
+        }
+        for (k, v) in [
+            ("track.lr_translation", self.track.lr_translation),
+            ("track.lr_rotation", self.track.lr_rotation),
+            ("depth_radius_m", self.depth_radius_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(k, v.to_string(), "must be finite and ≥ 0"));
+            }
+        }
+        for (k, v) in [
+            ("map.densify_stride", self.map.densify_stride),
+            ("map.keyframe_every", self.map.keyframe_every),
+            ("depth_splat_px", self.depth_splat_px),
+        ] {
+            if v == 0 || v > 16 {
+                return Err(bad(k, v.to_string(), "must be in 1..=16"));
+            }
+        }
+        if self.map.iterations > 10_000 || self.track.iterations > 10_000 {
+            return Err(bad("iterations", "> 10000".into(), "too many"));
+        }
+        Ok(())
+    }
+
+    /// λ1 and λ2 for a frame whose `D_real` has valid-pixel fraction `x`: scaled by σ(x) and 1 − σ(x) (Eq. 25)
+    /// when the adaptive weight is on.
+    pub fn weights(&self, x: f32) -> (f32, f32) {
+        if self.adaptive_weight {
+            let s = 1.0 / (1.0 + (-x).exp());
+            (self.lambda_depth * s, self.lambda_rgb * (1.0 - s))
+        } else {
+            (self.lambda_depth, self.lambda_rgb)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_rejects_unknown_and_bad_keys() {
+        let p = Path::new("gs.toml");
+        assert!(GsConfig::from_toml_str("", p).is_ok());
+        assert!(GsConfig::from_toml_str("bogus = 1", p).is_err());
+        let e = GsConfig::from_toml_str("[map]\ntau_opacity = 2.0", p).expect_err("out of range");
+        assert!(e.to_string().contains("map.tau_opacity"), "{e}");
+        let e = GsConfig::from_toml_str("[map]\ndensify_stride = 0", p).expect_err("zero");
+        assert!(e.to_string().contains("densify_stride"), "{e}");
+    }
+
+    #[test]
+    fn adaptive_weight_follows_the_sigmoid() {
+        let cfg = GsConfig::default();
+        let (a, b) = cfg.weights(0.0);
+        assert!((a - 0.5).abs() < 1e-6 && (b - 0.5).abs() < 1e-6);
+        let (a, b) = cfg.weights(1.0);
+        assert!((a - 0.731_058_6).abs() < 1e-5 && (a + b - 1.0).abs() < 1e-6);
+        let off = GsConfig { adaptive_weight: false, ..GsConfig::default() };
+        assert_eq!(off.weights(0.3), (1.0, 1.0));
+    }
+}

@@ -1,0 +1,96 @@
+//! `humanoid slam map` on a short simulated recording at 320×240, with the ground-truth base trajectory given as
+//! the prior (`--poses`, a TUM file): writes map.ply in the 3DGS layout, one PNG per held-out frame named by its
+//! stamp, summary.json, and prints the JSON with the keys and Table 4's per-module times.
+
+use std::process::Command;
+
+use hil_sim::sensors::{RecordOptions, ScriptedMotion, SensorsConfig, World, record};
+use kinematics::RobotModel;
+use msgs::McapReader;
+use msgs::convert::{pose_from_ros, stamp_of};
+use msgs::ros::nav_msgs;
+
+#[test]
+fn map_writes_ply_heldout_pngs_and_json() {
+    let root = humanoid_tests::workspace_root();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let world = World::load(&root.join("config/worlds/lab.toml")).expect("world");
+    let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot");
+    let mut cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors");
+    cfg.camera.width = 320;
+    cfg.camera.height = 240;
+    cfg.camera.fx /= 2.0;
+    cfg.camera.fy /= 2.0;
+    cfg.camera.cx = (cfg.camera.cx + 0.5) / 2.0 - 0.5;
+    cfg.camera.cy = (cfg.camera.cy + 0.5) / 2.0 - 0.5;
+    cfg.camera.rate_hz = 10.0;
+    cfg.motion.still_s = 0.3;
+    let motion = ScriptedMotion::new(&cfg.motion, &world, &model, 2).expect("motion");
+    let opts =
+        RecordOptions { duration_s: 1.0, seed: 2, depth: false, world_label: "lab".into(), motion_label: "s".into() };
+    let bag = dir.path().join("run.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&bag).expect("create"));
+    record(&world, &cfg, &model, &motion, &opts, file, &mut |_| {}).expect("records");
+
+    // The truth as a TUM trajectory (what `humanoid slam odom` writes).
+    let mut tum = String::from("# t x y z qx qy qz qw\n");
+    for m in McapReader::open(&bag).expect("opens") {
+        let m = m.expect("message");
+        if m.topic == "/ground_truth/odom" {
+            let o: nav_msgs::Odometry = m.decode().expect("odometry");
+            let p = pose_from_ros(&o.pose.pose);
+            let (t, q) = (p.translation.vector, p.rotation.coords);
+            tum.push_str(&format!(
+                "{:.9} {} {} {} {} {} {} {}\n",
+                stamp_of(&o.header).as_secs_f64(),
+                t.x,
+                t.y,
+                t.z,
+                q.x,
+                q.y,
+                q.z,
+                q.w
+            ));
+        }
+    }
+    let poses = dir.path().join("truth.tum");
+    std::fs::write(&poses, tum).expect("tum");
+    let out = dir.path().join("out");
+    let res = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .current_dir(&root)
+        .args(["slam", "map", "--json", "--holdout-every", "4", "--max-frames", "8", "--bag"])
+        .arg(&bag)
+        .arg("--out-dir")
+        .arg(&out)
+        .arg("--poses")
+        .arg(&poses)
+        .output()
+        .expect("runs");
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&res.stdout).expect("one JSON object");
+    assert_eq!(j["frames"], 8, "{j}");
+    assert_eq!(j["heldout_frames"], 2, "{j}");
+    for key in ["psnr_db", "ssim", "ms_tracking_per_frame", "ms_mapping_per_frame"] {
+        assert!(j[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {j}");
+    }
+    assert!(j["gaussians"].as_u64().is_some_and(|g| g > 1000), "{j}");
+    assert!(j["table4_s_per_frame"]["total"].as_f64().is_some_and(|t| t > 0.0), "{j}");
+    assert!(j["psnr_db"].as_f64().is_some_and(|p| p > 15.0), "{j}");
+
+    let pngs: Vec<_> = std::fs::read_dir(out.join("heldout")).expect("heldout dir").flatten().collect();
+    assert_eq!(pngs.len(), 2);
+    for p in &pngs {
+        let name = p.file_name().into_string().expect("utf8");
+        assert!(name.strip_suffix(".png").is_some_and(|s| s.parse::<i64>().is_ok()), "{name}");
+    }
+    let ply = std::fs::read(out.join("map.ply")).expect("map.ply");
+    let header = String::from_utf8_lossy(&ply[..ply.len().min(600)]).to_string();
+    assert!(header.starts_with("ply\nformat binary_little_endian 1.0\n"), "{header}");
+    for p in ["f_dc_0", "opacity", "scale_2", "rot_3"] {
+        assert!(header.contains(&format!("property float {p}\n")), "{p}: {header}");
+    }
+    let n = j["gaussians"].as_u64().expect("count") as usize;
+    let body = ply.len() - (header.find("end_header\n").expect("end") + "end_header\n".len());
+    assert_eq!(body, n * 17 * 4);
+    assert!(out.join("summary.json").exists());
+}

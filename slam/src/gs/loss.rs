@@ -1,0 +1,220 @@
+//! Losses on rendered images and their gradients with respect to the rendered pixels.
+//!
+//! - Image-gradient losses (Eq. 16–17): Σ_p ‖∇I_render(p) − ∇I_real(p)‖² with forward differences in x and y,
+//!   over pixels where both ends are valid (a depth where `D_real` has one; inside the silhouette mask when tracking).
+//! - L1 terms on depth and colour (not in the paper's equations; the gradient losses alone leave absolute colour and
+//!   depth free, so the map update adds them, SplaTAM-style).
+//! - The training SSIM (Eq. 22): 11×11 Gaussian window σ 1.5, zero padding, mean over every pixel and channel, with
+//!   its analytic gradient.
+//!
+//! Every loss is normalised by the pixel count, so weights do not depend on the resolution.
+
+use rayon::prelude::*;
+
+use crate::eval::image::gaussian_window;
+
+/// Adds `weight · Σ ‖∇r − ∇t‖² / n_pixels` over the `channels` interleaved channels of `render` against `target`
+/// and its gradient to `grad`. A pixel counts where `target` is finite and `mask` (if any) is true at both ends.
+#[allow(clippy::too_many_arguments)]
+pub fn gradient_loss(
+    render: &[f32],
+    target: &[f32],
+    w: usize,
+    h: usize,
+    channels: usize,
+    mask: Option<&[bool]>,
+    weight: f32,
+    grad: &mut [f32],
+) -> f64 {
+    if weight == 0.0 {
+        return 0.0;
+    }
+    let norm = weight / (w * h) as f32;
+    let ok = |i: usize| mask.is_none_or(|m| m[i]);
+    let mut loss = 0f64;
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            if !ok(i) {
+                continue;
+            }
+            for (go, j) in [(u + 1 < w, i + 1), (v + 1 < h, i + w)] {
+                if !go || !ok(j) {
+                    continue;
+                }
+                for c in 0..channels {
+                    let (a, b) = (i * channels + c, j * channels + c);
+                    if !(target[a].is_finite() && target[b].is_finite()) {
+                        continue;
+                    }
+                    let e = (render[b] - render[a]) - (target[b] - target[a]);
+                    loss += (norm * e * e) as f64;
+                    let ge = 2.0 * norm * e;
+                    grad[b] += ge;
+                    grad[a] -= ge;
+                }
+            }
+        }
+    }
+    loss
+}
+
+/// Adds `weight · Σ |r − t| / n_pixels` (where `target` is finite and `mask` allows) and its gradient.
+pub fn l1_loss(
+    render: &[f32],
+    target: &[f32],
+    channels: usize,
+    mask: Option<&[bool]>,
+    weight: f32,
+    grad: &mut [f32],
+) -> f64 {
+    if weight == 0.0 {
+        return 0.0;
+    }
+    let n_px = render.len() / channels;
+    let norm = weight / n_px as f32;
+    let mut loss = 0f64;
+    for k in 0..render.len() {
+        if mask.is_some_and(|m| !m[k / channels]) || !target[k].is_finite() {
+            continue;
+        }
+        let e = render[k] - target[k];
+        loss += (norm * e.abs()) as f64;
+        grad[k] += norm * e.signum();
+    }
+    loss
+}
+
+fn filter_zero(img: &[f32], w: usize, h: usize, k: &[f32]) -> Vec<f32> {
+    let r = k.len() / 2;
+    let mut tmp = vec![0f32; w * h];
+    tmp.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        let src = &img[v * w..(v + 1) * w];
+        for (u, o) in row.iter_mut().enumerate() {
+            let lo = u.saturating_sub(r);
+            let hi = (u + r).min(w - 1);
+            let mut s = 0.0;
+            for x in lo..=hi {
+                s += k[x + r - u] * src[x];
+            }
+            *o = s;
+        }
+    });
+    let mut out = vec![0f32; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        let lo = v.saturating_sub(r);
+        let hi = (v + r).min(h - 1);
+        for y in lo..=hi {
+            let kv = k[y + r - v];
+            let src = &tmp[y * w..(y + 1) * w];
+            for (o, s) in row.iter_mut().zip(src) {
+                *o += kv * s;
+            }
+        }
+    });
+    out
+}
+
+/// Adds `weight · (1 − SSIM(render, target))` (training SSIM, see the module text) over `channels` interleaved
+/// channels and its gradient with respect to `render`; returns the loss and the SSIM.
+pub fn ssim_loss(
+    render: &[f32],
+    target: &[f32],
+    w: usize,
+    h: usize,
+    channels: usize,
+    weight: f32,
+    grad: &mut [f32],
+) -> (f64, f64) {
+    let k: Vec<f32> = gaussian_window(1.5, 3.5).into_iter().map(|v| v as f32).collect();
+    let (c1, c2) = (1e-4f32, 9e-4f32);
+    let n = (w * h * channels) as f32;
+    let mut ssim_sum = 0f64;
+    for c in 0..channels {
+        let x: Vec<f32> = (0..w * h).map(|i| render[i * channels + c]).collect();
+        let y: Vec<f32> = (0..w * h).map(|i| target[i * channels + c]).collect();
+        let f = |v: &[f32]| filter_zero(v, w, h, &k);
+        let mx = f(&x);
+        let my = f(&y);
+        let sxx = f(&x.iter().map(|v| v * v).collect::<Vec<_>>());
+        let syy = f(&y.iter().map(|v| v * v).collect::<Vec<_>>());
+        let sxy = f(&x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>());
+        let mut d_mu = vec![0f32; w * h];
+        let mut d_sxx = vec![0f32; w * h];
+        let mut d_sxy = vec![0f32; w * h];
+        for i in 0..w * h {
+            let (ux, uy) = (mx[i], my[i]);
+            let a1 = 2.0 * ux * uy + c1;
+            let a2 = 2.0 * (sxy[i] - ux * uy) + c2;
+            let b1 = ux * ux + uy * uy + c1;
+            let b2 = (sxx[i] - ux * ux) + (syy[i] - uy * uy) + c2;
+            let bb = b1 * b2;
+            let s = a1 * a2 / bb;
+            ssim_sum += s as f64;
+            // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (μx, E[x²], E[xy] independent), written without dividing by A1, A2.
+            d_mu[i] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
+            d_sxx[i] = -s / b2;
+            d_sxy[i] = 2.0 * a1 / bb;
+        }
+        if weight != 0.0 {
+            // The adjoint of zero-padded filtering with a symmetric window is the same filtering.
+            let g_mu = f(&d_mu);
+            let g_xx = f(&d_sxx);
+            let g_xy = f(&d_sxy);
+            let scale = -weight / n;
+            for i in 0..w * h {
+                grad[i * channels + c] += scale * (g_mu[i] + 2.0 * x[i] * g_xx[i] + y[i] * g_xy[i]);
+            }
+        }
+    }
+    let ssim = ssim_sum / n as f64;
+    (weight as f64 * (1.0 - ssim), ssim)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn fd_check(f: &dyn Fn(&[f32], &mut [f32]) -> f64, x: &[f32]) {
+        let mut g = vec![0f32; x.len()];
+        f(x, &mut g);
+        let mut scratch = vec![0f32; x.len()];
+        for k in (0..x.len()).step_by(7) {
+            let h = 1e-3;
+            let mut xp = x.to_vec();
+            xp[k] += h;
+            let lp = f(&xp, &mut scratch);
+            xp[k] -= 2.0 * h;
+            let lm = f(&xp, &mut scratch);
+            let num = (lp - lm) / (2.0 * h as f64);
+            assert!((num - g[k] as f64).abs() < 2e-3 * (1.0 + num.abs()) + 1e-5, "{k}: {num} vs {}", g[k]);
+        }
+    }
+
+    #[test]
+    fn loss_gradients_match_finite_differences() {
+        let (w, h) = (17, 13);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let x: Vec<f32> = (0..w * h * 3).map(|_| rng.random_range(0.1..0.9)).collect();
+        let clean: Vec<f32> = (0..w * h * 3).map(|_| rng.random_range(0.1..0.9)).collect();
+        let mut t = clean.clone();
+        t[5] = f32::NAN;
+        let mask: Vec<bool> = (0..w * h).map(|i| i % 5 != 0).collect();
+        fd_check(&|x, g| gradient_loss(x, &t, w, h, 3, Some(&mask), 2.0, g), &x);
+        let td: Vec<f32> = t.iter().map(|v| v + 1.0).collect();
+        fd_check(&|x, g| l1_loss(x, &td, 3, Some(&mask), 1.5, g), &x);
+        fd_check(&|x, g| ssim_loss(x, &clean, w, h, 3, 0.5, g).0, &x);
+    }
+
+    #[test]
+    fn ssim_of_equal_images_is_one() {
+        let (w, h) = (16, 12);
+        let x: Vec<f32> = (0..w * h).map(|i| (i % 7) as f32 / 7.0).collect();
+        let mut g = vec![0f32; w * h];
+        let (l, s) = ssim_loss(&x, &x, w, h, 1, 1.0, &mut g);
+        assert!((s - 1.0).abs() < 1e-5 && l.abs() < 1e-5);
+        assert!(g.iter().all(|v| v.abs() < 1e-4));
+    }
+}

@@ -1,0 +1,256 @@
+//! The map update (§3.5–3.6). For each mapped frame at its tracked pose:
+//! 1. densify: new Gaussians where the map does not explain the pixels — silhouette below a threshold, or the map's
+//!    depth behind `D_real` by more than k× the median depth error — at the back-projected `D_real` (holes filled
+//!    from neighbours, then from the nearest data by push-pull), radius r = D/f (Eq. 24) times the sampling stride, the pixel's colour, mid opacity;
+//! 2. optimise `L_map + α L_opacity + β (1 − SSIM)` (Eq. 19–23; L_map unmasked, plus L1 terms) with Adam on
+//!    every parameter, cycling over the current frame and the selected keyframes: the most recent one and the one
+//!    overlapping most with the current view (overlap: the share of the current frame's back-projected depth that
+//!    lands inside the keyframe's image);
+//! 3. prune nearly transparent (o < τ) and oversized Gaussians;
+//! 4. every n-th mapped frame becomes a keyframe.
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Point3};
+
+use super::frame::{Frame, fill_all, fill_holes};
+use super::loss::{gradient_loss, l1_loss, ssim_loss};
+use super::model::{Adam, Gaussians, sigmoid};
+use super::render::Renderer;
+use super::{GsConfig, MapConfig};
+
+/// A mapped frame kept for later optimisation.
+#[derive(Debug, Clone)]
+pub struct Keyframe {
+    pub frame: Frame,
+    pub t_camera_world: Isometry3<f64>,
+}
+
+/// What one map update did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MapStats {
+    pub added: usize,
+    pub pruned: usize,
+    pub gaussians: usize,
+    /// Keyframes optimised together with the current frame.
+    pub keyframes_used: usize,
+    /// Loss of the current frame before and after.
+    pub loss_first: f64,
+    pub loss_last: f64,
+    pub ms_densify: f64,
+    pub ms_optimise: f64,
+    pub ms: f64,
+}
+
+/// The Gaussian map and its keyframes.
+#[derive(Debug, Clone)]
+pub struct Mapper {
+    pub gaussians: Gaussians,
+    pub keyframes: Vec<Keyframe>,
+    pub renderer: Renderer,
+    mapped: usize,
+}
+
+/// The map loss of one view (Eq. 23 without the opacity term) and its pixel gradients.
+fn map_view_loss(
+    out: &super::render::RenderOutput,
+    frame: &Frame,
+    cfg: &GsConfig,
+    dl_c: &mut [f32],
+    dl_d: &mut [f32],
+) -> f64 {
+    let mc = &cfg.map;
+    let (w, h) = (out.width, out.height);
+    dl_c.fill(0.0);
+    dl_d.fill(0.0);
+    let (l1, l2) = cfg.weights(frame.depth_density());
+    let mut loss = gradient_loss(&out.depth, &frame.depth, w, h, 1, None, l1, dl_d);
+    loss += gradient_loss(&out.color, &frame.rgb, w, h, 3, None, l2, dl_c);
+    loss += l1_loss(&out.depth, &frame.depth, 1, None, mc.w_depth_l1, dl_d);
+    loss += l1_loss(&out.color, &frame.rgb, 3, None, mc.w_rgb_l1, dl_c);
+    if mc.beta_ssim > 0.0 {
+        loss += ssim_loss(&out.color, &frame.rgb, w, h, 3, mc.beta_ssim, dl_c).0;
+    }
+    loss
+}
+
+impl Mapper {
+    pub fn new(renderer: Renderer) -> Mapper {
+        Mapper { gaussians: Gaussians::default(), keyframes: Vec::new(), renderer, mapped: 0 }
+    }
+
+    /// The share of `frame`'s depth pixels (sampled) that, seen from `kf`, fall inside its image.
+    pub fn overlap(frame: &Frame, t_camera_world: &Isometry3<f64>, kf: &Keyframe) -> f32 {
+        let cam = &frame.camera;
+        let t_wc = t_camera_world.inverse();
+        let t_kc = kf.t_camera_world * t_wc;
+        let step = ((cam.pixels() / 1500).max(1) as f64).sqrt().ceil() as usize;
+        let (mut inside, mut total) = (0usize, 0usize);
+        for v in (0..cam.height).step_by(step) {
+            for u in (0..cam.width).step_by(step) {
+                let d = frame.depth[v * cam.width + u];
+                if !d.is_finite() {
+                    continue;
+                }
+                total += 1;
+                let p = Point3::new(
+                    (u as f64 - cam.cx as f64) / cam.fx as f64 * d as f64,
+                    (v as f64 - cam.cy as f64) / cam.fy as f64 * d as f64,
+                    d as f64,
+                );
+                let q = t_kc * p;
+                if q.z > 0.05 {
+                    let kc = &kf.frame.camera;
+                    let pu = kc.fx as f64 * q.x / q.z + kc.cx as f64;
+                    let pv = kc.fy as f64 * q.y / q.z + kc.cy as f64;
+                    if pu >= 0.0 && pv >= 0.0 && pu < kc.width as f64 && pv < kc.height as f64 {
+                        inside += 1;
+                    }
+                }
+            }
+        }
+        if total == 0 { 0.0 } else { inside as f32 / total as f32 }
+    }
+
+    /// The keyframes to optimise with `frame`: the most recent and the one overlapping most (if another).
+    pub fn select_keyframes(&self, frame: &Frame, t_camera_world: &Isometry3<f64>) -> Vec<usize> {
+        let Some(last) = self.keyframes.len().checked_sub(1) else { return Vec::new() };
+        let mut sel = vec![last];
+        let best = (0..last)
+            .map(|k| (k, Self::overlap(frame, t_camera_world, &self.keyframes[k])))
+            .filter(|(_, o)| *o > 0.0)
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((k, _)) = best {
+            sel.push(k);
+        }
+        sel
+    }
+
+    /// Adds Gaussians where the map does not explain `frame` seen from `t_camera_world`; returns how many.
+    pub fn densify(&mut self, frame: &Frame, t_camera_world: &Isometry3<f64>, mc: &MapConfig) -> usize {
+        let cam = frame.camera;
+        let (w, h) = (cam.width, cam.height);
+        let out = self.renderer.render(&self.gaussians, t_camera_world);
+        let mut errs: Vec<f32> = (0..w * h)
+            .filter(|&i| frame.depth[i].is_finite() && out.silhouette[i] > 0.5)
+            .map(|i| (out.depth[i] / out.silhouette[i] - frame.depth[i]).abs())
+            .collect();
+        let median = if errs.is_empty() {
+            f32::INFINITY
+        } else {
+            let mid = errs.len() / 2;
+            *errs.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
+        };
+        let filled = fill_all(&fill_holes(&frame.depth, w, h, 3), w, h);
+        let t_wc: Isometry3<f32> = t_camera_world.inverse().cast();
+        let stride = mc.densify_stride;
+        let f = cam.focal();
+        let mut added = 0;
+        for v in (stride / 2..h).step_by(stride) {
+            for u in (stride / 2..w).step_by(stride) {
+                let i = v * w + u;
+                let d = filled[i];
+                if !d.is_finite() || d <= super::render::NEAR_M {
+                    continue;
+                }
+                let unexplained = out.silhouette[i] < mc.densify_silhouette
+                    || (frame.depth[i].is_finite()
+                        && out.depth[i] / out.silhouette[i].max(1e-6) > frame.depth[i]
+                        && (out.depth[i] / out.silhouette[i].max(1e-6) - frame.depth[i]).abs()
+                            > mc.densify_depth_factor * median);
+                if !unexplained {
+                    continue;
+                }
+                let pc = Point3::new((u as f32 - cam.cx) / cam.fx * d, (v as f32 - cam.cy) / cam.fy * d, d);
+                let pw = t_wc * pc;
+                let c = [frame.rgb[3 * i], frame.rgb[3 * i + 1], frame.rgb[3 * i + 2]];
+                self.gaussians.push([pw.x, pw.y, pw.z], d / f * stride as f32, mc.init_opacity, c);
+                added += 1;
+            }
+        }
+        added
+    }
+
+    /// Removes nearly transparent Gaussians and those larger than `max_radius_fraction` of their distance to the
+    /// camera at `t_camera_world`; returns how many.
+    pub fn prune(&mut self, t_camera_world: &Isometry3<f64>, mc: &MapConfig) -> usize {
+        let centre = t_camera_world.inverse().translation.vector.cast::<f32>();
+        let g = &self.gaussians;
+        let keep: Vec<bool> = (0..g.len())
+            .map(|i| {
+                let m = g.means[i];
+                let dist = ((m[0] - centre.x).powi(2) + (m[1] - centre.y).powi(2) + (m[2] - centre.z).powi(2)).sqrt();
+                sigmoid(g.opacity_logit[i]) >= mc.tau_opacity
+                    && g.log_radius[i].exp() <= mc.max_radius_fraction * dist.max(0.5)
+            })
+            .collect();
+        self.gaussians.retain(|i| keep[i])
+    }
+
+    /// One map update with `frame` at its tracked pose `t_world_camera` (§3.5): densify, optimise with the
+    /// selected keyframes, prune, maybe keep it as a keyframe.
+    pub fn update(&mut self, frame: &Frame, t_world_camera: &Isometry3<f64>, cfg: &GsConfig) -> MapStats {
+        let t0 = Instant::now();
+        let mc = &cfg.map;
+        let t_cw = t_world_camera.inverse();
+        let added = self.densify(frame, &t_cw, mc);
+        let ms_densify = t0.elapsed().as_secs_f64() * 1e3;
+        let kfs = self.select_keyframes(frame, &t_cw);
+        let t1 = Instant::now();
+        let n_px = frame.camera.pixels();
+        let (mut dl_c, mut dl_d) = (vec![0f32; 3 * n_px], vec![0f32; n_px]);
+        let zero_s = vec![0f32; n_px];
+        let n = self.gaussians.len();
+        let (mut a_mean, mut a_rad, mut a_op, mut a_col) =
+            (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
+        let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
+        // The current frame every other step, the keyframes in turn between.
+        for it in 0..mc.iterations {
+            let (view, pose, is_current) = if it % 2 == 0 || kfs.is_empty() {
+                (frame, t_cw, true)
+            } else {
+                let kf = &self.keyframes[kfs[(it / 2) % kfs.len()]];
+                (&kf.frame, kf.t_camera_world, false)
+            };
+            let out = self.renderer.render(&self.gaussians, &pose);
+            let loss = map_view_loss(&out, view, cfg, &mut dl_c, &mut dl_d);
+            if is_current {
+                if loss_first.is_nan() {
+                    loss_first = loss;
+                }
+                loss_last = loss;
+            }
+            let (mut gr, _) = self.renderer.backward(&self.gaussians, &out, &dl_c, &dl_d, &zero_s);
+            // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians.
+            if mc.alpha_opacity > 0.0 && n > 0 {
+                let k = mc.alpha_opacity / n as f32;
+                for (i, go) in gr.opacity_logit.iter_mut().enumerate() {
+                    let o = sigmoid(self.gaussians.opacity_logit[i]);
+                    *go += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
+                }
+            }
+            let g = &mut self.gaussians;
+            a_mean.step(g.means.as_flattened_mut(), gr.means.as_flattened(), mc.lr_means);
+            a_rad.step(&mut g.log_radius, &gr.log_radius, mc.lr_log_radius);
+            a_op.step(&mut g.opacity_logit, &gr.opacity_logit, mc.lr_opacity);
+            a_col.step(g.colors.as_flattened_mut(), gr.colors.as_flattened(), mc.lr_colors);
+        }
+        let ms_optimise = t1.elapsed().as_secs_f64() * 1e3;
+        let pruned = self.prune(&t_cw, mc);
+        self.mapped += 1;
+        if (self.mapped - 1).is_multiple_of(mc.keyframe_every) {
+            self.keyframes.push(Keyframe { frame: frame.clone(), t_camera_world: t_cw });
+        }
+        MapStats {
+            added,
+            pruned,
+            gaussians: self.gaussians.len(),
+            keyframes_used: kfs.len(),
+            loss_first,
+            loss_last,
+            ms_densify,
+            ms_optimise,
+            ms: t0.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+}

@@ -1,0 +1,189 @@
+//! The map: isotropic Gaussians as a structure of arrays. Each parameter is one contiguous `f32` array in the
+//! parametrisation the optimiser works in (log radius, opacity logit, raw colour), so that a GPU backend can upload
+//! the arrays as they are and the CPU renderer reads them with unit stride.
+
+/// Isotropic Gaussians (centre μ, radius r, opacity o, view-independent RGB c; §3.2).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Gaussians {
+    /// World-frame centres, metres.
+    pub means: Vec<[f32; 3]>,
+    /// ln r.
+    pub log_radius: Vec<f32>,
+    /// logit o (o = 1 / (1 + e^−x)).
+    pub opacity_logit: Vec<f32>,
+    /// Linear RGB in [0, 1] (not clamped while optimising; clamped when written out).
+    pub colors: Vec<[f32; 3]>,
+}
+
+#[inline]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+#[inline]
+pub fn logit(p: f32) -> f32 {
+    let p = p.clamp(1e-6, 1.0 - 1e-6);
+    (p / (1.0 - p)).ln()
+}
+
+impl Gaussians {
+    pub fn len(&self) -> usize {
+        self.means.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.means.is_empty()
+    }
+
+    pub fn push(&mut self, mean: [f32; 3], radius: f32, opacity: f32, color: [f32; 3]) {
+        self.means.push(mean);
+        self.log_radius.push(radius.max(1e-6).ln());
+        self.opacity_logit.push(logit(opacity));
+        self.colors.push(color);
+    }
+
+    pub fn opacity(&self, i: usize) -> f32 {
+        sigmoid(self.opacity_logit[i])
+    }
+
+    pub fn radius(&self, i: usize) -> f32 {
+        self.log_radius[i].exp()
+    }
+
+    /// Keeps the Gaussians for which `keep(i)` is true, in order.
+    pub fn retain(&mut self, keep: impl Fn(usize) -> bool) -> usize {
+        let mask: Vec<bool> = (0..self.len()).map(&keep).collect();
+        let before = self.len();
+        fn filter<T: Copy>(v: &mut Vec<T>, mask: &[bool]) {
+            let mut i = 0;
+            v.retain(|_| {
+                let k = mask[i];
+                i += 1;
+                k
+            });
+        }
+        filter(&mut self.means, &mask);
+        filter(&mut self.log_radius, &mask);
+        filter(&mut self.opacity_logit, &mask);
+        filter(&mut self.colors, &mask);
+        before - self.len()
+    }
+
+    /// All parameters as one flat vector (means, log radius, opacity logit, colours) — for finite-difference checks
+    /// and a GPU upload.
+    pub fn flat_params(&self) -> Vec<f32> {
+        let mut v = Vec::with_capacity(self.len() * 8);
+        v.extend(self.means.iter().flatten());
+        v.extend(&self.log_radius);
+        v.extend(&self.opacity_logit);
+        v.extend(self.colors.iter().flatten());
+        v
+    }
+
+    /// The inverse of [`Self::flat_params`] for a map of the same size.
+    pub fn set_flat_params(&mut self, v: &[f32]) {
+        let n = self.len();
+        assert_eq!(v.len(), n * 8, "flat parameter vector of a map with {n} Gaussians");
+        for i in 0..n {
+            self.means[i] = [v[3 * i], v[3 * i + 1], v[3 * i + 2]];
+            self.log_radius[i] = v[3 * n + i];
+            self.opacity_logit[i] = v[4 * n + i];
+            self.colors[i] = [v[5 * n + 3 * i], v[5 * n + 3 * i + 1], v[5 * n + 3 * i + 2]];
+        }
+    }
+}
+
+/// Gradients of a loss with respect to every parameter of [`Gaussians`], same layout.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GaussianGrads {
+    pub means: Vec<[f32; 3]>,
+    pub log_radius: Vec<f32>,
+    pub opacity_logit: Vec<f32>,
+    pub colors: Vec<[f32; 3]>,
+}
+
+impl GaussianGrads {
+    pub fn zeros(n: usize) -> GaussianGrads {
+        GaussianGrads {
+            means: vec![[0.0; 3]; n],
+            log_radius: vec![0.0; n],
+            opacity_logit: vec![0.0; n],
+            colors: vec![[0.0; 3]; n],
+        }
+    }
+
+    pub fn flat(&self) -> Vec<f32> {
+        let mut v = Vec::with_capacity(self.means.len() * 8);
+        v.extend(self.means.iter().flatten());
+        v.extend(&self.log_radius);
+        v.extend(&self.opacity_logit);
+        v.extend(self.colors.iter().flatten());
+        v
+    }
+}
+
+/// Adam moments for one flat parameter array.
+#[derive(Debug, Clone, Default)]
+pub struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+}
+
+impl Adam {
+    pub fn new(n: usize) -> Adam {
+        Adam { m: vec![0.0; n], v: vec![0.0; n], t: 0 }
+    }
+
+    /// One step on `x` along `g` with step size `lr` (β1 0.9, β2 0.999, ε 1e-15 as in 3DGS).
+    pub fn step(&mut self, x: &mut [f32], g: &[f32], lr: f32) {
+        if self.m.len() != x.len() {
+            *self = Adam::new(x.len());
+        }
+        self.t += 1;
+        let (b1, b2) = (0.9f32, 0.999f32);
+        let c1 = 1.0 - b1.powi(self.t);
+        let c2 = 1.0 - b2.powi(self.t);
+        for i in 0..x.len() {
+            let gi = g[i];
+            if gi == 0.0 && self.m[i] == 0.0 {
+                continue;
+            }
+            self.m[i] = b1 * self.m[i] + (1.0 - b1) * gi;
+            self.v[i] = b2 * self.v[i] + (1.0 - b2) * gi * gi;
+            let mh = self.m[i] / c1;
+            let vh = self.v[i] / c2;
+            x[i] -= lr * mh / (vh.sqrt() + 1e-15);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flat_params_round_trip_and_retain() {
+        let mut g = Gaussians::default();
+        g.push([1.0, 2.0, 3.0], 0.1, 0.5, [0.1, 0.2, 0.3]);
+        g.push([4.0, 5.0, 6.0], 0.2, 0.01, [0.4, 0.5, 0.6]);
+        let v = g.flat_params();
+        let mut h = g.clone();
+        h.set_flat_params(&v);
+        assert_eq!(g, h);
+        assert!((g.opacity(0) - 0.5).abs() < 1e-6 && (g.radius(1) - 0.2).abs() < 1e-6);
+        assert_eq!(h.retain(|i| i == 1), 1);
+        assert_eq!(h.means, vec![[4.0, 5.0, 6.0]]);
+    }
+
+    #[test]
+    fn adam_descends_a_quadratic() {
+        let mut x = vec![3.0f32, -2.0];
+        let mut a = Adam::new(2);
+        for _ in 0..500 {
+            let g: Vec<f32> = x.iter().map(|v| 2.0 * v).collect();
+            a.step(&mut x, &g, 0.05);
+        }
+        assert!(x.iter().all(|v| v.abs() < 0.05), "{x:?}");
+    }
+}

@@ -1,0 +1,151 @@
+//! One camera frame through the map: track from the prior (the odometry's head-compensated camera pose), then
+//! either update the map (a mapped frame) or keep it for evaluation (a held-out frame: tracked, never mapped;
+//! rendered from the final map at its tracked pose by [`GsSlam::evaluate_heldout`]). The Table 5 ablations are options: without the odometry prior the pose is predicted
+//! at constant velocity from the last two estimates and tracked with more iterations (the paper: 60); without the
+//! adaptive weight λ1, λ2 are used as they are ([`GsConfig::adaptive_weight`]).
+
+use std::time::Instant;
+
+use nalgebra::Isometry3;
+
+use super::GsConfig;
+use super::frame::Frame;
+use super::map::{MapStats, Mapper};
+use super::render::Renderer;
+use super::track::{TrackResult, track};
+use crate::eval::image::{psnr, ssim};
+
+/// How a run treats its frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PipelineOptions {
+    /// Every n-th frame (the n-th, 2n-th, ...) is held out; 0 = none.
+    pub holdout_every: usize,
+    /// Start tracking from the odometry prior (false: the "without LiDAR odometry" ablation).
+    pub use_prior: bool,
+    /// Tracking iterations without the prior (the paper: 60).
+    pub no_prior_iterations: usize,
+}
+
+impl Default for PipelineOptions {
+    fn default() -> Self {
+        PipelineOptions { holdout_every: 8, use_prior: true, no_prior_iterations: 60 }
+    }
+}
+
+/// What became of one frame.
+#[derive(Debug, Clone)]
+pub struct FrameReport {
+    pub stamp_ns: i64,
+    pub heldout: bool,
+    /// The pose tracking started from and the one it returned.
+    pub t_world_camera_initial: Isometry3<f64>,
+    pub t_world_camera: Isometry3<f64>,
+    pub track: Option<TrackResult>,
+    pub map: Option<MapStats>,
+    pub ms_tracking: f64,
+    pub ms_mapping: f64,
+}
+
+/// The Gaussian SLAM back end: the map, its keyframes, the recent poses.
+#[derive(Debug, Clone)]
+pub struct GsSlam {
+    pub cfg: GsConfig,
+    pub opts: PipelineOptions,
+    pub mapper: Mapper,
+    frames: usize,
+    poses: Vec<Isometry3<f64>>,
+    /// Held-out frames and their tracked poses, rendered at the end.
+    heldout: Vec<(Frame, Isometry3<f64>)>,
+}
+
+impl GsSlam {
+    pub fn new(cfg: GsConfig, opts: PipelineOptions, renderer: Renderer) -> GsSlam {
+        GsSlam { cfg, opts, mapper: Mapper::new(renderer), frames: 0, poses: Vec::new(), heldout: Vec::new() }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Whether the frame at `index` (0-based, in arrival order) is held out. The first frame never is.
+    pub fn is_heldout(&self, index: usize) -> bool {
+        let n = self.opts.holdout_every;
+        n > 0 && index > 0 && (index + 1).is_multiple_of(n)
+    }
+
+    /// Processes one frame; `prior_t_world_camera` is the odometry's camera pose at the frame's stamp (used for
+    /// the first frame even without the prior, to anchor the map in the odometry's world frame).
+    pub fn process(&mut self, frame: &Frame, prior_t_world_camera: &Isometry3<f64>) -> FrameReport {
+        let index = self.frames;
+        self.frames += 1;
+        let heldout = self.is_heldout(index);
+        let initial = if self.opts.use_prior || self.poses.is_empty() {
+            *prior_t_world_camera
+        } else if self.poses.len() == 1 {
+            self.poses[0]
+        } else {
+            let (a, b) = (self.poses[self.poses.len() - 2], self.poses[self.poses.len() - 1]);
+            b * (a.inverse() * b)
+        };
+        let t0 = Instant::now();
+        let tracked = (!self.mapper.gaussians.is_empty()).then(|| {
+            let iters = if self.opts.use_prior { self.cfg.track.iterations } else { self.opts.no_prior_iterations };
+            track(&self.mapper.renderer, &self.mapper.gaussians, frame, &initial, &self.cfg, iters)
+        });
+        let ms_tracking = t0.elapsed().as_secs_f64() * 1e3;
+        let pose = tracked.as_ref().map_or(initial, |t| t.t_world_camera);
+        self.poses.push(pose);
+        let mut report = FrameReport {
+            stamp_ns: frame.stamp_ns,
+            heldout,
+            t_world_camera_initial: initial,
+            t_world_camera: pose,
+            track: tracked,
+            map: None,
+            ms_tracking,
+            ms_mapping: 0.0,
+        };
+        if heldout {
+            self.heldout.push((frame.clone(), pose));
+        } else {
+            let t1 = Instant::now();
+            report.map = Some(self.mapper.update(frame, &pose, &self.cfg));
+            report.ms_mapping = t1.elapsed().as_secs_f64() * 1e3;
+        }
+        report
+    }
+
+    /// Renders every held-out frame from the final map at its tracked pose and scores it against the frame (the
+    /// usual protocol: the map has then also seen the frames after it, as it has the ones before).
+    pub fn evaluate_heldout(&self) -> Vec<HeldoutEval> {
+        self.heldout
+            .iter()
+            .map(|(frame, pose)| {
+                let out = self.mapper.renderer.render(&self.mapper.gaussians, &pose.inverse());
+                let (w, h) = (frame.camera.width, frame.camera.height);
+                let render: Vec<f32> = out.color.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+                HeldoutEval {
+                    stamp_ns: frame.stamp_ns,
+                    psnr_db: psnr(&render, &frame.rgb),
+                    ssim: ssim(&render, &frame.rgb, w, h, 3),
+                    t_world_camera: *pose,
+                    render,
+                    target: frame.rgb.clone(),
+                }
+            })
+            .collect()
+    }
+}
+
+/// One held-out frame rendered from the final map.
+#[derive(Debug, Clone)]
+pub struct HeldoutEval {
+    pub stamp_ns: i64,
+    pub t_world_camera: Isometry3<f64>,
+    /// RGB in [0, 1], interleaved.
+    pub render: Vec<f32>,
+    pub target: Vec<f32>,
+    pub psnr_db: f64,
+    /// `None` for images smaller than the SSIM window.
+    pub ssim: Option<f64>,
+}
