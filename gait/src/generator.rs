@@ -96,7 +96,7 @@ pub struct GaitGenerator {
 }
 
 /// The sole rectangle under the foot, from the `{l,r}_foot_link` box and the sole frame below it.
-fn foot_shape(model: &RobotModel) -> Result<FootShape, GaitError> {
+pub(crate) fn foot_shape(model: &RobotModel) -> Result<FootShape, GaitError> {
     let body = model
         .bodies()
         .iter()
@@ -415,7 +415,7 @@ impl GaitGenerator {
 /// Joint targets that put the whole-body COM over `com_xy` with the pelvis upright at the crouch height and the soles
 /// flat on `feet`; arms swing against the legs. Returns the targets and the pelvis position. `poses` ends holding the
 /// FK of the result.
-fn posture(
+pub(crate) fn posture(
     model: &RobotModel,
     cfg: &GaitConfig,
     poses: &mut LinkPoses,
@@ -542,7 +542,7 @@ fn check_head(model: &RobotModel, cfg: &GaitConfig, duration: f64) -> Result<(),
 }
 
 /// How far apart fore-aft the feet may be in double support at this pelvis height [m].
-fn max_feet_apart(model: &RobotModel, cfg: &GaitConfig) -> Result<f64, GaitError> {
+pub(crate) fn max_feet_apart(model: &RobotModel, cfg: &GaitConfig) -> Result<f64, GaitError> {
     let (_, reach) = model.leg_reach(Side::Left).map_err(|source| GaitError::Ik { t: 0.0, source })?;
     let hip = model.t_base_hip(Side::Left).translation.vector;
     let straight = model.leg_fk(Side::Left, &[0.0; 5]).translation.vector;

@@ -14,6 +14,7 @@
 mod config;
 mod error;
 mod generator;
+mod online;
 mod plan;
 mod preview;
 
@@ -23,5 +24,6 @@ pub use config::{
 };
 pub use error::GaitError;
 pub use generator::{GaitGenerator, GaitTick, WalkCheck};
+pub use online::{CommandLimits, CommandRefused, OnlineWalker, WalkCommand};
 pub use plan::{FootShape, Footstep, FootstepPlan, PlanState, Support, polygon_margin, swing_profile};
 pub use preview::{CartAxis, GRAVITY, PreviewGains, solve_dare};

@@ -204,7 +204,7 @@ impl FootstepPlan {
     }
 
     /// The ZMP reference point on one foot: its centre plus the configured offset (y inward).
-    fn zmp_on(&self, side: Side, sole: Vector2<f64>) -> Vector2<f64> {
+    pub(crate) fn zmp_on(&self, side: Side, sole: Vector2<f64>) -> Vector2<f64> {
         let inward = match side {
             Side::Left => -1.0,
             Side::Right => 1.0,
@@ -212,7 +212,7 @@ impl FootstepPlan {
         self.foot_center(sole) + Vector2::new(self.zmp_offset.x, inward * self.zmp_offset.y)
     }
 
-    fn mid(&self, feet: &[Vector2<f64>; 2]) -> Vector2<f64> {
+    pub(crate) fn mid(&self, feet: &[Vector2<f64>; 2]) -> Vector2<f64> {
         (self.foot_center(feet[0]) + self.foot_center(feet[1])) / 2.0
     }
 

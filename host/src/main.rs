@@ -3,6 +3,8 @@
 use clap::{Parser, Subcommand};
 
 mod cmd;
+mod ros;
+mod runtime;
 
 #[derive(Debug, Parser)]
 #[command(name = "humanoid", version, about = "18-DOF STS3215 humanoid: servos, model, simulator", long_about = None)]

@@ -16,7 +16,7 @@ pub mod sensor;
 mod stamp;
 
 pub use error::MsgsError;
-pub use mcap_io::{McapMessage, McapReader, McapSummary, McapWriter, Qos, Topic};
+pub use mcap_io::{McapExtras, McapMessage, McapReader, McapSummary, McapWriter, Qos, Topic};
 pub use pose::{StampedTransform, Trajectory, frames};
 pub use ros::RosMessage;
 pub use sensor::{CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, LidarPoint};

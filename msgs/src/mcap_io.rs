@@ -95,6 +95,23 @@ impl<W: Write + Seek> McapWriter<W> {
         Self::with_options(w, opts)
     }
 
+    /// A writer for a log that must survive a crash: small zstd chunks of `chunk_size` bytes, each written out as it
+    /// closes (pair it with an unbuffered sink, or call [`McapWriter::flush`] now and then).
+    pub fn streaming(w: W, chunk_size: u64) -> Result<Self, MsgsError> {
+        let opts = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(concat!("humanoid-msgs/", env!("CARGO_PKG_VERSION")))
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(chunk_size.max(1024)))
+            .compression_threads(0);
+        Self::with_options(w, opts)
+    }
+
+    /// Names the file in error messages (for writers made with [`McapWriter::new`] on a file opened elsewhere).
+    pub fn set_path(&mut self, path: &Path) {
+        self.path = path.to_path_buf();
+    }
+
     /// A writer with the caller's `mcap` options (the profile is forced to `ros2`).
     pub fn with_options(w: W, opts: mcap::WriteOptions) -> Result<Self, MsgsError> {
         let path = PathBuf::from("<stream>");
@@ -154,6 +171,33 @@ impl<W: Write + Seek> McapWriter<W> {
         let m = mcap::records::Metadata { name: name.to_string(), metadata: entries };
         let path = self.path.clone();
         self.inner.write_metadata(&m).map_err(|source| MsgsError::Mcap { path, source })
+    }
+
+    /// Adds an attachment (a config file, a calibration) recorded at `log_time`; finishes the current chunk first.
+    pub fn write_attachment(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        log_time: Stamp,
+        data: &[u8],
+    ) -> Result<(), MsgsError> {
+        let t = log_time.nanos().max(0) as u64;
+        let a = mcap::Attachment {
+            log_time: t,
+            create_time: t,
+            name: name.to_string(),
+            media_type: media_type.to_string(),
+            data: std::borrow::Cow::Borrowed(data),
+        };
+        let path = self.path.clone();
+        self.inner.attach(&a).map_err(|source| MsgsError::Mcap { path, source })
+    }
+
+    /// Ends the current chunk and flushes the sink: a reader of the file as it is now (a crash right after) gets every
+    /// message written so far.
+    pub fn flush(&mut self) -> Result<(), MsgsError> {
+        let path = self.path.clone();
+        self.inner.flush().map_err(|source| MsgsError::Mcap { path, source })
     }
 
     /// Writes the summary and footer and returns the sink, flushed.
@@ -239,6 +283,43 @@ impl<R: Read> Iterator for McapReader<R> {
             sequence: m.sequence,
             data: m.data.into_owned(),
         }))
+    }
+}
+
+/// The attachments and metadata records of a recording, in file order (a log that was cut off, without its end,
+/// is read up to where it stops).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct McapExtras {
+    /// `(name, media type, data)`.
+    pub attachments: Vec<(String, String, Vec<u8>)>,
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+}
+
+impl McapExtras {
+    pub fn read(path: &Path) -> Result<McapExtras, MsgsError> {
+        let bytes = std::fs::read(path).map_err(|source| MsgsError::Io { path: path.to_path_buf(), source })?;
+        let reader = mcap::read::LinearReader::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|source| MsgsError::Mcap { path: path.to_path_buf(), source })?;
+        let mut out = McapExtras::default();
+        for r in reader {
+            match r {
+                Ok(mcap::records::Record::Attachment { header, data, .. }) => {
+                    out.attachments.push((header.name, header.media_type, data.into_owned()))
+                }
+                Ok(mcap::records::Record::Metadata(m)) => out.metadata.push((m.name, m.metadata)),
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        Ok(out)
+    }
+
+    pub fn attachment(&self, name: &str) -> Option<&[u8]> {
+        self.attachments.iter().find(|a| a.0 == name).map(|a| a.2.as_slice())
+    }
+
+    pub fn metadata(&self, name: &str) -> Option<&BTreeMap<String, String>> {
+        self.metadata.iter().find(|m| m.0 == name).map(|m| &m.1)
     }
 }
 

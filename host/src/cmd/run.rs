@@ -1,9 +1,146 @@
-//! (being built)
-use anyhow::Result;
+//! `humanoid run`: the robot's runtime — the servo loop, the sensors (simulated for now), the odometry, ROS 2, the
+//! MCAP log and the safety stops — on the simulated robot (`--sim`, simulated time) or the real one (`--port`).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+
+use anyhow::{Context, Result, bail};
+use gait::WalkCommand;
+
+use crate::cmd::servo::{Connection, open_bus};
+use crate::runtime::config::RuntimeConfig;
+use crate::runtime::control::{self, BusSource, FaultAt, RunOptions};
 
 #[derive(Debug, clap::Args)]
-pub struct RunArgs {}
+pub struct RunArgs {
+    /// Runtime config (default: the shipped config/host.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The simulated robot on simulated time (`clock.sim_speed`; see --speed).
+    #[arg(long, conflicts_with = "port")]
+    pub sim: bool,
+    /// Drive the simulated robot through the rigid-body physics (hil_sim::physics) instead of the kinematic twin.
+    #[arg(long, requires = "sim")]
+    pub physics: bool,
+    /// Physics parameters (default: the shipped config/physics.toml).
+    #[arg(long, requires = "physics")]
+    pub physics_config: Option<PathBuf>,
+    /// Serial device of the servo bus (the real robot, or a simulator's /dev/pts/N).
+    #[arg(long)]
+    pub port: Option<String>,
+    /// Line rate of --port.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub baud: u32,
+    /// Simulated seconds per wall second with --sim (0: as fast as possible); overrides clock.sim_speed.
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Stop (safely) after this many seconds of run time.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Record the run as MCAP (written as FILE.part until the run ends).
+    #[arg(long = "mcap", visible_alias = "record", value_name = "run.mcap")]
+    pub mcap: Option<PathBuf>,
+    /// Walk commands at walk times: `T:FORWARD_M_S,LATERAL_M` (repeatable), e.g. `--cmd 1:0.06,0 --cmd 8:0,0`.
+    #[arg(long = "cmd", value_name = "T:V,L", allow_hyphen_values = true)]
+    pub cmd: Vec<String>,
+    /// Inject a fault into the simulated bus: `ID:KIND[@T]`, KIND no-reply|overload|overheat|voltage|late=S|clear.
+    #[arg(long, requires = "sim")]
+    pub fault: Vec<String>,
+    /// No ROS 2 node (the log and the loop only).
+    #[arg(long)]
+    pub no_ros: bool,
+    /// The simulated servos' return delay [µs] (overrides sim.return_delay_us).
+    #[arg(long)]
+    pub return_delay_us: Option<u32>,
+    /// Print the summary as one JSON line.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: &RunArgs) -> Result<()> {
-    anyhow::bail!("not built yet")
+/// `T:V,L` → (T, command).
+fn parse_cmd(s: &str) -> Result<(f64, WalkCommand)> {
+    let (t, rest) = s.split_once(':').with_context(|| format!("--cmd '{s}': expected T:FORWARD,LATERAL"))?;
+    let (v, l) = rest.split_once(',').unwrap_or((rest, "0"));
+    let num = |x: &str| -> Result<f64> {
+        x.trim().parse::<f64>().ok().filter(|v| v.is_finite()).with_context(|| format!("--cmd '{s}': bad number '{x}'"))
+    };
+    let t = num(t)?;
+    if t < 0.0 {
+        bail!("--cmd '{s}': time must be ≥ 0");
+    }
+    Ok((t, WalkCommand { forward_speed: num(v)?, lateral_step: num(l)? }))
+}
+
+pub fn run(args: &RunArgs) -> Result<()> {
+    let (mut cfg, text) = match &args.config {
+        Some(p) => RuntimeConfig::load(p)?,
+        None => RuntimeConfig::shipped()?,
+    };
+    if let Some(s) = args.speed {
+        cfg.clock.sim_speed = s;
+    }
+    if let Some(rd) = args.return_delay_us {
+        cfg.sim.return_delay_us = rd;
+    }
+    cfg.validate()?;
+    if let Some(d) = args.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        bail!("--duration {d} must be a positive number of seconds");
+    }
+    let script = args.cmd.iter().map(|c| parse_cmd(c)).collect::<Result<Vec<_>>>()?;
+    let faults = args.fault.iter().map(|f| FaultAt::parse(f)).collect::<Result<Vec<_>>>()?;
+    let source = if args.physics {
+        let config = match &args.physics_config {
+            Some(p) => p.clone(),
+            None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config/physics.toml"),
+        };
+        BusSource::Physics { faults, config }
+    } else if args.sim {
+        BusSource::Sim { faults }
+    } else if let Some(port) = &args.port {
+        let conn = Connection {
+            port: Some(port.clone()),
+            sim: false,
+            baud: args.baud,
+            return_delay_us: Some(0),
+            latency_ms: 1.0,
+            retries: 0,
+            backend: crate::cmd::servo::Backend::Native,
+        };
+        BusSource::Open(open_bus(&conn)?.bus)
+    } else {
+        bail!("say where the servos are: --sim, or --port /dev/ttyUSB0");
+    };
+    let stop = Arc::new(AtomicU32::new(0));
+    {
+        let stop = stop.clone();
+        // SIGINT and SIGTERM (ctrlc's `termination` feature): the first stops safely, the second at once.
+        if let Err(e) = ctrlc::set_handler(move || {
+            stop.fetch_add(1, Ordering::SeqCst);
+        }) {
+            tracing::warn!("signal handler: {e}");
+        }
+    }
+    eprintln!("humanoid run: started ({})", if args.sim { "sim" } else { "robot" });
+    let summary = control::run(RunOptions {
+        cfg,
+        cfg_text: text,
+        source,
+        duration: args.duration,
+        log: args.mcap.clone(),
+        script,
+        stop,
+        ros: !args.no_ros,
+    })?;
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    if let Some(t) = &summary.safety_trip {
+        bail!("the walk was stopped by a safety trip: {t}");
+    }
+    Ok(())
 }

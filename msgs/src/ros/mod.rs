@@ -133,9 +133,28 @@ pub mod std_msgs {
     #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
     pub struct Header {
         pub stamp: builtin_interfaces::Time,
-        pub frame_id: String,
+        pub frame_id: std::string::String,
     }
     ros_message!(Header, "std_msgs/msg/Header");
+
+    /// `std_msgs/msg/String`.
+    #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+    pub struct String {
+        pub data: std::string::String,
+    }
+    ros_message!(String, "std_msgs/msg/String");
+}
+
+/// `rosgraph_msgs`
+pub mod rosgraph_msgs {
+    use super::*;
+
+    /// `rosgraph_msgs/msg/Clock`: what `/clock` carries when a simulator owns time (`use_sim_time`).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+    pub struct Clock {
+        pub clock: builtin_interfaces::Time,
+    }
+    ros_message!(Clock, "rosgraph_msgs/msg/Clock");
 }
 
 /// `geometry_msgs`
@@ -186,6 +205,13 @@ pub mod geometry_msgs {
         pub pose: Pose,
     }
     ros_message!(PoseStamped, "geometry_msgs/msg/PoseStamped");
+
+    #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+    pub struct PointStamped {
+        pub header: std_msgs::Header,
+        pub point: Point,
+    }
+    ros_message!(PointStamped, "geometry_msgs/msg/PointStamped");
 
     /// Row-major 6×6 covariance over (x, y, z, rot x, rot y, rot z).
     #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -434,6 +460,10 @@ mod tests {
             geometry_msgs::TransformStamped::NAME,
             tf2_msgs::TFMessage::NAME,
             nav_msgs::Odometry::NAME,
+            geometry_msgs::PointStamped::NAME,
+            geometry_msgs::Twist::NAME,
+            std_msgs::String::NAME,
+            rosgraph_msgs::Clock::NAME,
         ] {
             assert!(schema_text(name).is_some(), "{name} has an unresolved dependency");
         }

@@ -1,0 +1,220 @@
+//! The ROS 2 bridge: a `ros2-client` (pure Rust RustDDS, no ROS install) node on its own thread. The runtime hands
+//! it messages through a bounded queue (a slow network never stalls the servo loop: a full queue drops and counts);
+//! it publishes them and forwards `/cmd_walk` to the loop, which checks each command against its limits.
+//!
+//! Types are `msgs::ros` structs (serde, fields in `.msg` order); their DDS names follow ROS 2
+//! (`sensor_msgs::msg::dds_::JointState_` on topic `rt/joint_states`), so any ROS 2 node or plain DDS participant
+//! (Cyclone DDS in the tests) talks to it.
+
+use std::net::Ipv4Addr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use anyhow::{Context as _, Result, anyhow};
+use crossbeam_channel::{Receiver, Sender, bounded};
+use msgs::RosMessage;
+use msgs::ros::{geometry_msgs, nav_msgs, rosgraph_msgs, sensor_msgs, tf2_msgs};
+use ros2_client::{Context, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile};
+
+/// A message for the bridge to publish.
+#[derive(Debug, Clone)]
+pub enum RosOut {
+    JointStates(sensor_msgs::JointState),
+    Imu(Box<sensor_msgs::Imu>),
+    Odom(Box<nav_msgs::Odometry>),
+    Tf(tf2_msgs::TFMessage),
+    TfStatic(tf2_msgs::TFMessage),
+    Points(sensor_msgs::PointCloud2),
+    Zmp(geometry_msgs::PointStamped),
+    Com(geometry_msgs::PointStamped),
+    Clock(rosgraph_msgs::Clock),
+}
+
+/// The loop's handle on the bridge.
+#[derive(Clone)]
+pub struct RosSender {
+    tx: Option<Sender<RosOut>>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl RosSender {
+    pub fn none() -> RosSender {
+        RosSender { tx: None, dropped: Arc::default() }
+    }
+
+    pub fn send(&self, m: RosOut) {
+        if let Some(tx) = &self.tx
+            && tx.try_send(m).is_err()
+        {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
+/// The bridge thread.
+pub struct RosBridge {
+    sender: RosSender,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+fn type_name<M: RosMessage>() -> MessageTypeName {
+    let mut it = M::NAME.split('/');
+    let pkg = it.next().unwrap_or("");
+    let ty = it.nth(1).unwrap_or("");
+    MessageTypeName::new(pkg, ty)
+}
+
+/// `a/b/c` as a ROS name: namespace `/a/b`, base `c`.
+fn ros_name(topic: &str) -> Result<Name> {
+    let (ns, base) = match topic.rsplit_once('/') {
+        Some((ns, base)) => (format!("/{ns}"), base),
+        None => ("/".to_string(), topic),
+    };
+    Name::new(&ns, base).map_err(|e| anyhow!("topic name /{topic}: {e:?}"))
+}
+
+fn qos() -> QosProfile {
+    use ros2_client::qos::{Durability, History, WhenFull};
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Fail)
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 })
+}
+
+struct Pubs {
+    joint_states: Publisher<sensor_msgs::JointState>,
+    imu: Publisher<sensor_msgs::Imu>,
+    odom: Publisher<nav_msgs::Odometry>,
+    tf: Publisher<tf2_msgs::TFMessage>,
+    tf_static: Publisher<tf2_msgs::TFMessage>,
+    points: Publisher<sensor_msgs::PointCloud2>,
+    zmp: Publisher<geometry_msgs::PointStamped>,
+    com: Publisher<geometry_msgs::PointStamped>,
+    clock: Publisher<rosgraph_msgs::Clock>,
+}
+
+impl RosBridge {
+    /// Starts the node `humanoid` on `domain_id`; `/cmd_walk` messages go to `commands`.
+    pub fn start(domain_id: u16, localhost_only: bool, commands: Sender<geometry_msgs::Twist>) -> Result<RosBridge> {
+        let mut b = rustdds::DomainParticipantBuilder::new(domain_id);
+        if localhost_only {
+            b = b.with_only_networks([Ipv4Addr::LOCALHOST]);
+        }
+        let dp = b.build().map_err(|e| anyhow!("DDS participant on domain {domain_id}: {e:?}"))?;
+        let ctx = Context::from_domain_participant(dp).map_err(|e| anyhow!("ROS 2 context: {e:?}"))?;
+        let mut node = ctx
+            .new_node(
+                NodeName::new("/", "humanoid").map_err(|e| anyhow!("node name: {e:?}"))?,
+                NodeOptions::new().enable_rosout(false),
+            )
+            .map_err(|e| anyhow!("ROS 2 node: {e:?}"))?;
+        let q = qos();
+        macro_rules! publisher {
+            ($ty:ty, $name:literal) => {{
+                let topic = node
+                    .create_topic(&ros_name($name)?, type_name::<$ty>(), &q)
+                    .map_err(|e| anyhow!("topic /{}: {e:?}", $name))?;
+                node.create_publisher::<$ty>(&topic, None).map_err(|e| anyhow!("publisher /{}: {e:?}", $name))?
+            }};
+        }
+        let pubs = Pubs {
+            joint_states: publisher!(sensor_msgs::JointState, "joint_states"),
+            imu: publisher!(sensor_msgs::Imu, "imu/data"),
+            odom: publisher!(nav_msgs::Odometry, "odom"),
+            tf: publisher!(tf2_msgs::TFMessage, "tf"),
+            tf_static: publisher!(tf2_msgs::TFMessage, "tf_static"),
+            points: publisher!(sensor_msgs::PointCloud2, "lidar/points"),
+            zmp: publisher!(geometry_msgs::PointStamped, "gait/zmp"),
+            com: publisher!(geometry_msgs::PointStamped, "gait/com"),
+            clock: publisher!(rosgraph_msgs::Clock, "clock"),
+        };
+        let cmd_topic = node
+            .create_topic(&ros_name("cmd_walk")?, type_name::<geometry_msgs::Twist>(), &q)
+            .map_err(|e| anyhow!("topic /cmd_walk: {e:?}"))?;
+        let sub = node
+            .create_subscription::<geometry_msgs::Twist>(&cmd_topic, None)
+            .map_err(|e| anyhow!("subscription /cmd_walk: {e:?}"))?;
+        let (tx, rx) = bounded::<RosOut>(4096);
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("ros".into())
+            .spawn(move || {
+                // The node and context live as long as the thread.
+                let _keep = (ctx, node);
+                serve(&pubs, &sub, &rx, &commands, &s)
+            })
+            .context("starting the ROS 2 thread")?;
+        Ok(RosBridge { sender: RosSender { tx: Some(tx), dropped: Arc::default() }, stop, thread: Some(thread) })
+    }
+
+    pub fn sender(&self) -> RosSender {
+        self.sender.clone()
+    }
+
+    /// Publishes what is queued, then stops.
+    pub fn stop(mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn serve(
+    p: &Pubs,
+    sub: &ros2_client::Subscription<geometry_msgs::Twist>,
+    rx: &Receiver<RosOut>,
+    commands: &Sender<geometry_msgs::Twist>,
+    stop: &AtomicBool,
+) {
+    loop {
+        let stopping = stop.load(Ordering::SeqCst);
+        match rx.recv_timeout(Duration::from_millis(5)) {
+            Ok(m) => publish(p, m),
+            Err(crossbeam_channel::RecvTimeoutError::Timeout) if stopping => break,
+            Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+            Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+        }
+        while let Ok(m) = rx.try_recv() {
+            publish(p, m);
+        }
+        loop {
+            match sub.take() {
+                Ok(Some((twist, _))) => {
+                    let _ = commands.try_send(twist);
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!("/cmd_walk: {e:?}");
+                    break;
+                }
+            }
+        }
+    }
+}
+
+fn publish(p: &Pubs, m: RosOut) {
+    let r = match m {
+        RosOut::JointStates(m) => p.joint_states.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::Imu(m) => p.imu.publish(*m).map_err(|e| format!("{e:?}")),
+        RosOut::Odom(m) => p.odom.publish(*m).map_err(|e| format!("{e:?}")),
+        RosOut::Tf(m) => p.tf.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::TfStatic(m) => p.tf_static.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::Points(m) => p.points.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::Zmp(m) => p.zmp.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::Com(m) => p.com.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::Clock(m) => p.clock.publish(m).map_err(|e| format!("{e:?}")),
+    };
+    if let Err(e) = r {
+        // A reliable writer with a full window drops this sample rather than stall; the next one follows.
+        tracing::debug!("ROS 2 publish: {e}");
+    }
+}

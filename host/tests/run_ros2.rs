@@ -1,0 +1,200 @@
+//! ROS 2 interop: a Cyclone DDS participant (the `cyclonedds` Python peer, not our code) and `humanoid run --sim`
+//! inside a private network namespace with only loopback (`unshare -n`). The peer receives `/joint_states`,
+//! `/odom` and `/gait/com`; its `/cmd_walk` reaches the host and starts the walk, and an out-of-range one is refused
+//! with a logged reason.
+
+use std::process::Command;
+
+use serde_json::Value;
+
+const PEER: &str = r#"
+import json, os, signal, subprocess, sys, time
+from dataclasses import dataclass
+from cyclonedds.core import Policy, Qos
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl.types import array, float64, int32, sequence, uint32
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
+
+@dataclass
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: int32
+    nanosec: uint32
+
+@dataclass
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+@dataclass
+class JointState(IdlStruct, typename="sensor_msgs::msg::dds_::JointState_"):
+    header: Header
+    name: sequence[str]
+    position: sequence[float64]
+    velocity: sequence[float64]
+    effort: sequence[float64]
+
+@dataclass
+class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
+    x: float64
+    y: float64
+    z: float64
+
+@dataclass
+class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+    x: float64
+    y: float64
+    z: float64
+
+@dataclass
+class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+    x: float64
+    y: float64
+    z: float64
+    w: float64
+
+@dataclass
+class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
+    position: Point
+    orientation: Quaternion
+
+@dataclass
+class PoseWithCovariance(IdlStruct, typename="geometry_msgs::msg::dds_::PoseWithCovariance_"):
+    pose: Pose
+    covariance: array[float64, 36]
+
+@dataclass
+class Twist(IdlStruct, typename="geometry_msgs::msg::dds_::Twist_"):
+    linear: Vector3
+    angular: Vector3
+
+@dataclass
+class TwistWithCovariance(IdlStruct, typename="geometry_msgs::msg::dds_::TwistWithCovariance_"):
+    twist: Twist
+    covariance: array[float64, 36]
+
+@dataclass
+class Odometry(IdlStruct, typename="nav_msgs::msg::dds_::Odometry_"):
+    header: Header
+    child_frame_id: str
+    pose: PoseWithCovariance
+    twist: TwistWithCovariance
+
+@dataclass
+class PointStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PointStamped_"):
+    header: Header
+    point: Point
+
+humanoid, config, log, summary = sys.argv[1:5]
+host = subprocess.Popen([humanoid, "run", "--config", config, "--sim", "--speed", "1", "--duration", "60",
+                         "--mcap", log, "--json"], stdout=open(summary, "w"), stderr=subprocess.PIPE)
+qos = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.Durability.Volatile, Policy.History.KeepLast(10))
+dp = DomainParticipant(0)
+js = DataReader(dp, Topic(dp, "rt/joint_states", JointState), qos=qos)
+od = DataReader(dp, Topic(dp, "rt/odom", Odometry), qos=qos)
+com = DataReader(dp, Topic(dp, "rt/gait/com", PointStamped), qos=qos)
+cmd = DataWriter(dp, Topic(dp, "rt/cmd_walk", Twist), qos=qos)
+out = {"joint_states": 0, "odom": 0, "names": [], "com_x": [], "odom_frame": ""}
+def pump():
+    for m in js.take(N=100):
+        out["joint_states"] += 1
+        out["names"] = list(m.name)
+    for m in od.take(N=100):
+        out["odom"] += 1
+        out["odom_frame"] = m.header.frame_id + ">" + m.child_frame_id
+    for m in com.take(N=100):
+        out["com_x"].append(m.point.x)
+t0 = time.time()
+sent_bad = sent_good = False
+while time.time() - t0 < 50:
+    pump()
+    t = time.time() - t0
+    # After the crouch (2 s) the walk takes commands: first one out of range, then a good one.
+    if not sent_bad and out["joint_states"] > 0 and t > 4:
+        cmd.write(Twist(Vector3(0.5, 0.0, 0.0), Vector3(0.0, 0.0, 0.0)))
+        sent_bad = True
+    if sent_bad and not sent_good and t > 5:
+        cmd.write(Twist(Vector3(0.06, 0.0, 0.0), Vector3(0.0, 0.0, 0.0)))
+        sent_good = True
+    if sent_good and out["odom"] >= 5 and len(out["com_x"]) > 10 and out["com_x"][-1] - out["com_x"][0] > 0.03:
+        break
+    time.sleep(0.02)
+host.send_signal(signal.SIGTERM)
+try:
+    _, err = host.communicate(timeout=30)
+except subprocess.TimeoutExpired:
+    host.kill()
+    _, err = host.communicate()
+out["host_rc"] = host.returncode
+out["host_stderr"] = err.decode(errors="replace")[-3000:]
+out["com_x"] = [out["com_x"][0], out["com_x"][-1]] if out["com_x"] else []
+print(json.dumps(out))
+"#;
+
+#[test]
+fn cyclone_dds_peer_reads_state_and_steers_the_walk_inside_a_private_network() {
+    let Some(py) = humanoid_tests::python_with(&["cyclonedds"]) else { return };
+    let unshare_ok = Command::new("unshare").args(["-n", "true"]).status().is_ok_and(|s| s.success());
+    if !unshare_ok {
+        assert!(!humanoid_tests::peers_required(), "unshare -n is needed for the ROS 2 interop test");
+        eprintln!("SKIP: unshare -n is not permitted here");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let c = humanoid_tests::workspace_root().join("config");
+    let cfg = dir.path().join("host.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[files]\nrobot = {:?}\ngait = {:?}\n[sim]\nworld = {:?}\nsensors = {:?}\n",
+            c.join("robot.toml"),
+            c.join("gait.toml"),
+            c.join("worlds/room.toml"),
+            c.join("sensors.toml")
+        ),
+    )
+    .unwrap();
+    let xml = dir.path().join("cyclonedds.xml");
+    std::fs::write(
+        &xml,
+        "<CycloneDDS><Domain id=\"any\"><General><Interfaces><NetworkInterface name=\"lo\"/></Interfaces>\
+         </General><Discovery><ParticipantIndex>auto</ParticipantIndex><Peers><Peer address=\"127.0.0.1\"/>\
+         </Peers></Discovery></Domain></CycloneDDS>",
+    )
+    .unwrap();
+    let peer = dir.path().join("peer.py");
+    std::fs::write(&peer, PEER).unwrap();
+    let log = dir.path().join("run.mcap");
+    let summary = dir.path().join("summary.json");
+    let out = Command::new("unshare")
+        .args(["-n", "sh", "-c", "ip link set lo up && ip link set lo multicast on; exec \"$0\" \"$@\""])
+        .arg(&py)
+        .arg(&peer)
+        .arg(env!("CARGO_BIN_EXE_humanoid"))
+        .arg(&cfg)
+        .arg(&log)
+        .arg(&summary)
+        .env("CYCLONEDDS_URI", format!("file://{}", xml.display()))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "peer failed:\n{}\n{stdout}", String::from_utf8_lossy(&out.stderr));
+    let p: Value = serde_json::from_str(stdout.lines().last().unwrap_or("")).unwrap();
+    assert_eq!(p["host_rc"], 0, "{p}");
+    assert!(p["joint_states"].as_u64().unwrap() > 100, "{p}");
+    assert_eq!(p["names"].as_array().unwrap().len(), 18, "{p}");
+    assert!(p["odom"].as_u64().unwrap() >= 5, "{p}");
+    assert_eq!(p["odom_frame"], "odom>base", "{p}");
+    let com = p["com_x"].as_array().unwrap();
+    assert!(com[1].as_f64().unwrap() - com[0].as_f64().unwrap() > 0.03, "the peer's command moved the robot: {p}");
+    // The host saw both commands: the good one taken, the bad one refused with its reason.
+    let s: Value = serde_json::from_str(std::fs::read_to_string(&summary).unwrap().trim()).unwrap();
+    assert_eq!(s["commands_accepted"], 1, "{s}");
+    assert_eq!(s["commands_refused"], 1, "{s}");
+    let refusal = s["events"].as_array().unwrap().iter().find(|e| e["kind"] == "command_refused").unwrap();
+    assert!(refusal["detail"].as_str().unwrap().contains("forward_speed = 0.5"), "{refusal}");
+    assert_eq!(s["stopped_by"], "signal");
+}

@@ -1,0 +1,333 @@
+//! `humanoid run` as a process against the simulated robot on simulated time: steering, safety stops on injected
+//! bus faults, the watchdog, signals (SIGTERM/SIGINT safe stop, SIGKILL leaving a readable log) and the
+//! deterministic replay of the odometry from the log.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use msgs::ros::{geometry_msgs, sensor_msgs, std_msgs};
+use msgs::{McapExtras, McapMessage, McapReader, McapSummary};
+use serde_json::Value;
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_humanoid")
+}
+
+/// A host.toml in `dir` pointing at the workspace's configs, with `extra` appended to its tables.
+fn config(dir: &Path, lidar: bool, odometry: bool, extra: &str) -> PathBuf {
+    let c = humanoid_tests::workspace_root().join("config");
+    let text = format!(
+        "[files]\nrobot = {:?}\ngait = {:?}\n[sim]\nworld = {:?}\nsensors = {:?}\nlidar = {lidar}\n\
+         [odometry]\nenabled = {odometry}\n[ros]\nenabled = false\n{extra}",
+        c.join("robot.toml"),
+        c.join("gait.toml"),
+        c.join("worlds/room.toml"),
+        c.join("sensors.toml"),
+    );
+    let p = dir.join("host.toml");
+    std::fs::write(&p, text).expect("write config");
+    p
+}
+
+fn run(args: &[&str]) -> (Output, Value) {
+    let out = Command::new(bin()).arg("run").args(args).output().expect("humanoid runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let json = stdout.lines().rev().find_map(|l| serde_json::from_str::<Value>(l).ok()).unwrap_or_else(|| {
+        panic!("no JSON summary; stderr:\n{}\nstdout:\n{stdout}", String::from_utf8_lossy(&out.stderr))
+    });
+    (out, json)
+}
+
+fn messages(path: &Path) -> Vec<McapMessage> {
+    // A log being written may not exist yet.
+    McapReader::open(path).map(|r| r.map_while(Result::ok).collect()).unwrap_or_default()
+}
+
+fn on<'a>(msgs: &'a [McapMessage], topic: &str) -> impl Iterator<Item = &'a McapMessage> {
+    let topic = topic.to_string();
+    msgs.iter().filter(move |m| m.topic == topic)
+}
+
+#[test]
+fn commands_steer_the_walk_forward_and_sideways() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), false, false, "");
+    let cfg = cfg.to_str().unwrap();
+    let (o, fwd) = run(&["--config", cfg, "--sim", "--no-ros", "--duration", "9", "--cmd", "0:0.06,0", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, side) = run(&["--config", cfg, "--sim", "--no-ros", "--duration", "9", "--cmd", "0:0,0.012", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, still) = run(&["--config", cfg, "--sim", "--no-ros", "--duration", "5", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = |v: &Value, k: &str| v[k].as_f64().unwrap();
+    // 7 s of walking at 0.06 m/s, less the preview latency before the first step.
+    assert!(f(&fwd, "distance_x_m") > 0.2, "{fwd}");
+    assert!(f(&fwd, "distance_y_m").abs() < 0.02, "{fwd}");
+    assert!(f(&side, "distance_y_m") > 0.05, "{side}");
+    assert!(f(&side, "distance_x_m").abs() < 0.02, "{side}");
+    assert_eq!(still["steps"], 0, "{still}");
+    assert!(f(&still, "distance_x_m").abs() < 1e-3);
+    for v in [&fwd, &side, &still] {
+        assert_eq!(v["deadline_misses"], 0, "{v}");
+        assert!(v["safety_trip"].is_null(), "{v}");
+        assert_eq!(v["stopped_by"], "duration");
+    }
+}
+
+#[test]
+fn limits_outside_the_gait_are_refused_before_any_motion() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), false, false, "[command]\nmax_forward_speed = 0.45\n");
+    let out =
+        Command::new(bin()).args(["run", "--config", cfg.to_str().unwrap(), "--sim", "--no-ros"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("max_forward_speed"), "{err}");
+    let cfg = config(dir.path(), false, false, "");
+    let out = Command::new(bin())
+        .args(["run", "--config", cfg.to_str().unwrap(), "--sim", "--no-ros", "--cmd", "1:0.3,0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("forward_speed = 0.3"), "{err}");
+}
+
+/// Runs a forward walk with `fault` injected at 4 s and checks the gait stopped at once and the robot settled.
+fn faulted_walk(fault: &str, kind: &str, extra_args: &[&str]) -> Value {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), false, false, "");
+    let log = dir.path().join("run.mcap");
+    let mut args = vec![
+        "--config",
+        cfg.to_str().unwrap(),
+        "--sim",
+        "--no-ros",
+        "--duration",
+        "7",
+        "--cmd",
+        "0:0.06,0",
+        "--mcap",
+        log.to_str().unwrap(),
+        "--json",
+    ];
+    if !fault.is_empty() {
+        args.extend(["--fault", fault]);
+    }
+    args.extend(extra_args);
+    let (o, v) = run(&args);
+    assert!(!o.status.success(), "a safety trip ends the run with an error: {v}");
+    assert_eq!(v["safety_trip"]["kind"], kind, "{v}");
+    let trip_t =
+        v["events"].as_array().unwrap().iter().find(|e| e["kind"] == "safety_trip").unwrap()["t"].as_f64().unwrap();
+    let msgs = messages(&log);
+    // The gait stops at once: no gait tick after the trip's tick.
+    let last_gait = on(&msgs, "/gait/com").map(|m| m.log_time.as_secs_f64()).fold(0.0, f64::max);
+    assert!(last_gait < trip_t + 1e-6, "gait went on to {last_gait} after the trip at {trip_t}");
+    // The settle after it is slow (≤ settle_speed 0.5 rad/s on every joint) and ends still.
+    let targets: Vec<(f64, Vec<f64>)> = on(&msgs, "/joint_targets")
+        .map(|m| (m.log_time.as_secs_f64(), m.decode::<sensor_msgs::JointState>().unwrap().position))
+        .filter(|(t, _)| *t >= trip_t)
+        .collect();
+    assert!(targets.len() > 50, "the robot is held after the trip");
+    for w in targets.windows(2) {
+        let dt = w[1].0 - w[0].0;
+        for (a, b) in w[0].1.iter().zip(&w[1].1) {
+            assert!(
+                (b - a).abs() / dt <= 0.5 * 1.5 + 1e-6,
+                "joint moved at {} rad/s after the trip",
+                (b - a).abs() / dt
+            );
+        }
+    }
+    let (a, b) = (&targets[targets.len() - 2].1, &targets[targets.len() - 1].1);
+    assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9), "the robot ends still");
+    let events: Vec<String> =
+        on(&msgs, "/runtime/events").map(|m| m.decode::<std_msgs::String>().unwrap().data).collect();
+    assert!(events.iter().any(|e| e.contains("safety_trip")), "{events:?}");
+    v
+}
+
+#[test]
+fn a_silent_servo_stops_the_gait_at_once() {
+    let v = faulted_walk("5:no-reply@4", "no_reply", &[]);
+    assert_eq!(v["safety_trip"]["id"], 5);
+    let t = v["events"].as_array().unwrap().iter().find(|e| e["kind"] == "safety_trip").unwrap()["t"].as_f64().unwrap();
+    assert!((4.0..4.05).contains(&t), "tripped at {t} (2 missed replies after 4 s)");
+}
+
+#[test]
+fn overload_overheat_and_voltage_errors_stop_the_gait() {
+    for (fault, bits) in [("3:overload@4", "OVERLOAD"), ("7:overheat@4.5", "OVERHEAT"), ("12:voltage@5", "VOLTAGE")] {
+        let v = faulted_walk(fault, "servo_error", &[]);
+        let got = v["safety_trip"]["bits"].as_str().unwrap().to_uppercase();
+        assert!(got.contains(bits), "{fault}: {v}");
+    }
+}
+
+#[test]
+fn the_watchdog_stops_a_loop_that_overruns_its_ticks() {
+    // The factory 500 µs return delay makes one 18-servo cycle ≈ 12 ms: every 10 ms tick overruns.
+    let v = faulted_walk("", "watchdog", &["--return-delay-us", "500"]);
+    assert!(v["deadline_misses"].as_u64().unwrap() >= 5, "{v}");
+}
+
+fn spawn(args: &[&str]) -> Child {
+    Command::new(bin()).arg("run").args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("spawn")
+}
+
+/// Waits until `path` holds at least one complete chunk of joint states.
+fn wait_for_log(path: &Path, min_joint_states: usize) {
+    let t0 = Instant::now();
+    loop {
+        let n = messages(path).iter().filter(|m| m.topic == "/joint_states").count();
+        if n >= min_joint_states {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "the log {} never filled", path.display());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: sending a signal to our own child process by its pid.
+    let r = unsafe { libc::kill(child.id() as i32, sig) };
+    assert_eq!(r, 0);
+}
+
+#[test]
+fn sigterm_and_sigint_stop_safely_and_close_the_log() {
+    for sig in [libc::SIGTERM, libc::SIGINT] {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = config(dir.path(), false, false, "");
+        let log = dir.path().join("run.mcap");
+        let part = dir.path().join("run.mcap.part");
+        let child = spawn(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--sim",
+            "--no-ros",
+            "--speed",
+            "2",
+            "--duration",
+            "120",
+            "--cmd",
+            "0:0.06,0",
+            "--mcap",
+            log.to_str().unwrap(),
+            "--json",
+        ]);
+        // Into the walk: the crouch takes 2 s of simulated time, 1 s here.
+        wait_for_log(&part, 500);
+        signal(&child, sig);
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        assert_eq!(v["stopped_by"], "signal", "{v}");
+        assert_eq!(v["final_phase"], "double", "stopped on both feet: {v}");
+        assert!(v["duration_s"].as_f64().unwrap() < 60.0);
+        // The log is complete: summary, renamed, the run's config attached.
+        assert!(!part.exists() && log.exists());
+        let s = McapSummary::read(&log).unwrap();
+        assert!(s.topic("/joint_states").unwrap().message_count > 400);
+        let x = McapExtras::read(&log).unwrap();
+        assert!(x.attachment("config/host.toml").is_some() && x.attachment("config/robot.toml").is_some());
+        assert!(x.metadata("calibration").unwrap().contains_key("t_base_lidar"));
+        assert!(x.metadata("run_summary").is_some());
+        // The last targets are the crouch, held still.
+        let msgs = messages(&log);
+        let t: Vec<Vec<f64>> =
+            on(&msgs, "/joint_targets").map(|m| m.decode::<sensor_msgs::JointState>().unwrap().position).collect();
+        let (a, b) = (&t[t.len() - 2], &t[t.len() - 1]);
+        assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 2e-3), "the settle has ended");
+    }
+}
+
+#[test]
+fn a_killed_run_leaves_a_log_readable_up_to_its_last_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), false, false, "[log]\nchunk_kib = 64\nflush_interval_s = 0.2\n");
+    let log = dir.path().join("run.mcap");
+    let part = dir.path().join("run.mcap.part");
+    let mut child = spawn(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--sim",
+        "--no-ros",
+        "--speed",
+        "2",
+        "--duration",
+        "120",
+        "--cmd",
+        "0:0.06,0",
+        "--mcap",
+        log.to_str().unwrap(),
+    ]);
+    // Past the crouch (3.4 s of simulated time) into the walk.
+    wait_for_log(&part, 500);
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(!log.exists(), "a killed run never finished its log");
+    let msgs = messages(&part);
+    let js: Vec<&McapMessage> = on(&msgs, "/joint_states").collect();
+    assert!(js.len() >= 500);
+    // Everything read decodes, in time order per topic.
+    for w in js.windows(2) {
+        assert!(w[0].log_time < w[1].log_time);
+    }
+    let _: sensor_msgs::JointState = js[js.len() - 1].decode().unwrap();
+    assert!(McapExtras::read(&part).unwrap().attachment("config/robot.toml").is_some());
+    assert!(on(&msgs, "/gait/com").next().is_some_and(|m| m.decode::<geometry_msgs::PointStamped>().is_ok()));
+    // The Python reader (streaming, no summary needed) reads the same messages.
+    if let Some(py) = humanoid_tests::python_with(&["mcap"]) {
+        let script = r#"
+import sys
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+topics, n = {}, 0
+try:
+    for r in StreamReader(open(sys.argv[1], "rb"), skip_magic=False).records:
+        if isinstance(r, Channel):
+            topics[r.id] = r.topic
+        elif isinstance(r, Message) and topics.get(r.channel_id) == "/joint_states":
+            n += 1
+except Exception:
+    pass  # the cut-off end of the file
+print(n)
+"#;
+        let n: usize = humanoid_tests::run_python(&py, script, &[part.to_str().unwrap()]).trim().parse().unwrap();
+        assert_eq!(n, js.len(), "python reads as many joint states as msgs' reader");
+    }
+}
+
+#[test]
+fn replay_of_the_log_reproduces_the_odometry() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), true, true, "");
+    let log = dir.path().join("run.mcap");
+    let (o, v) = run(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--sim",
+        "--no-ros",
+        "--duration",
+        "8",
+        "--cmd",
+        "0:0.06,0",
+        "--mcap",
+        log.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(v["lidar_frames"].as_u64().unwrap() >= 80, "{v}");
+    assert!(v["imu_samples"].as_u64().unwrap() >= 3200, "{v}");
+    let out = Command::new(bin()).args(["replay", log.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(r["identical"], true, "{r}");
+    assert_eq!(r["lidar_frames"], v["lidar_frames"], "{r} vs {v}");
+    assert_eq!(r["imu_samples"], v["imu_samples"], "{r} vs {v}");
+    assert_eq!(r["logged_poses"], v["odom_poses"], "{r} vs {v}");
+    assert!(r["poses"].as_u64().unwrap() > 0, "the odometry produced poses: {r}");
+}
