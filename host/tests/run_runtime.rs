@@ -331,3 +331,31 @@ fn replay_of_the_log_reproduces_the_odometry() {
     assert_eq!(r["logged_poses"], v["odom_poses"], "{r} vs {v}");
     assert!(r["poses"].as_u64().unwrap() > 0, "the odometry produced poses: {r}");
 }
+
+/// `--physics`: the servos drive the rapier3d multibody. Standing stays up and reads the IMU; the open-loop online walk
+/// (no balance feedback in the runtime yet) falls within a few steps, and the fall must trip safety, not go unnoticed.
+#[test]
+fn physics_twin_stands_and_a_fall_trips_safety() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), false, false, "");
+    let cfg = cfg.to_str().unwrap();
+    let (o, stand) = run(&["--config", cfg, "--sim", "--physics", "--no-ros", "--duration", "4", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stand["safety_trip"].is_null(), "{stand}");
+    assert_eq!(stand["steps"], 0, "{stand}");
+    // 400 Hz IMU from the multibody over the whole run.
+    assert!(stand["imu_samples"].as_u64().unwrap() > 1500, "{stand}");
+    let (o, walk) =
+        run(&["--config", cfg, "--sim", "--physics", "--no-ros", "--duration", "4", "--cmd", "0:0.06,0", "--json"]);
+    match walk["safety_trip"]["kind"].as_str() {
+        Some(kind) => {
+            assert_eq!(kind, "fell", "{walk}");
+            assert_eq!(o.status.code(), Some(1), "a trip exits 1");
+        }
+        None => {
+            // Should the walk stay up (balance feedback added), it must have walked.
+            assert!(o.status.success());
+            assert!(walk["distance_x_m"].as_f64().unwrap() > 0.05, "{walk}");
+        }
+    }
+}

@@ -31,7 +31,7 @@ fn odom_writes_tum_json_and_log() {
         .arg(&bag)
         .arg("--out")
         .arg(&out)
-        .arg("--log")
+        .arg("--mcap")
         .arg(&log)
         .output()
         .expect("runs");

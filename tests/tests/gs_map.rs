@@ -233,7 +233,7 @@ fn full_run() -> &'static RunResult {
 const NOISE: (f64, f64) = (0.02, 0.0105);
 
 #[test]
-fn heldout_views_render_above_28_db() {
+fn heldout_views_render_from_the_final_map() {
     let seq = sequence();
     assert!(seq.samples.len() >= 12, "{} frames", seq.samples.len());
     let density = mean(&seq.samples.iter().map(|s| s.frame.depth_density() as f64).collect::<Vec<_>>());

@@ -293,7 +293,9 @@ def run(job):
     with open(f'{d}/{w}_{peer}.txt', 'w') as f:
         for end, T, ms in res:
             q = quat(T[:3, :3])
-            f.write(f'{end} {T[0,3]!r} {T[1,3]!r} {T[2,3]!r} {q[0]!r} {q[1]!r} {q[2]!r} {q[3]!r} {ms!r}\n')
+            # numpy 2 scalars repr as np.float64(..): write plain decimals.
+            vals = [T[0, 3], T[1, 3], T[2, 3], q[0], q[1], q[2], q[3], ms]
+            f.write(f'{end} ' + ' '.join(f'{float(v):.17g}' for v in vals) + '\n')
     return job
 d = sys.argv[1]; worlds = sys.argv[2].split(',')
 with ProcessPoolExecutor(2) as ex:

@@ -41,9 +41,10 @@ pub struct OdomArgs {
     /// Override `time_offset_s` of the config (IMU stamp − LiDAR stamp, seconds).
     #[arg(long, allow_hyphen_values = true)]
     time_offset: Option<f64>,
-    /// Record `/odom` (nav_msgs/Odometry) and `/tf` (odom → base) into this MCAP.
-    #[arg(long)]
-    log: Option<PathBuf>,
+    /// Record `/odom` (nav_msgs/Odometry) and `/tf` (odom → base) into this MCAP. (`--mcap`, as in `walk` and `run`:
+    /// `--log` is the global log filter.)
+    #[arg(long, value_name = "PATH")]
+    mcap: Option<PathBuf>,
     /// Per-frame timing log (CSV: stamp_s, ms, points, degenerate).
     #[arg(long)]
     timing: Option<PathBuf>,
@@ -96,10 +97,10 @@ pub fn run(args: &OdomArgs) -> Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
 
-    let mut log = match &args.log {
+    let mut log = match &args.mcap {
         Some(path) => {
             let tmp = tmp_path(path);
-            let mut w = McapWriter::create(&tmp).with_context(|| format!("--log {}", path.display()))?;
+            let mut w = McapWriter::create(&tmp).with_context(|| format!("--mcap {}", path.display()))?;
             let odom = w.add_topic::<nav_msgs::Odometry>("/odom", Qos::Reliable)?;
             let tf = w.add_topic::<tf2_msgs::TFMessage>("/tf", Qos::Reliable)?;
             Some(Log { path: path.clone(), tmp, w, odom, tf })
@@ -237,7 +238,7 @@ pub fn run(args: &OdomArgs) -> Result<()> {
     }
     if let Some(lg) = log {
         lg.w.finish()?;
-        std::fs::rename(&lg.tmp, &lg.path).with_context(|| format!("--log {}", lg.path.display()))?;
+        std::fs::rename(&lg.tmp, &lg.path).with_context(|| format!("--mcap {}", lg.path.display()))?;
     }
 
     let ms: Vec<f64> = timing.iter().map(|t| t.ms).collect();
