@@ -57,18 +57,20 @@ pub struct WalkCheck {
     pub cart_zmp_rms_single_support: f64,
 }
 
+/// One computed tick before it is emitted: the emitted tick needs the next one too (link accelerations).
+/// Shared with the online walker.
 #[derive(Debug, Clone)]
-struct Raw {
-    t: f64,
-    state: PlanState,
-    q: JointVector,
-    com: Vector3<f64>,
-    com_ref: Vector2<f64>,
-    zmp_ref: Vector2<f64>,
-    zmp_cart: Vector2<f64>,
-    pelvis: Vector3<f64>,
+pub(crate) struct Raw {
+    pub(crate) t: f64,
+    pub(crate) state: PlanState,
+    pub(crate) q: JointVector,
+    pub(crate) com: Vector3<f64>,
+    pub(crate) com_ref: Vector2<f64>,
+    pub(crate) zmp_ref: Vector2<f64>,
+    pub(crate) zmp_cart: Vector2<f64>,
+    pub(crate) pelvis: Vector3<f64>,
     /// World COM of every body.
-    links: Vec<Vector3<f64>>,
+    pub(crate) links: Vec<Vector3<f64>>,
 }
 
 /// Generates the walk tick by tick. Built only from a plan that passed every check, so `next_tick` does not fail on
@@ -319,37 +321,7 @@ impl GaitGenerator {
     }
 
     fn emit(&mut self, k: usize) -> GaitTick {
-        let dt2 = self.dt * self.dt;
-        let (prev, cur, next) = (&self.hist[0], &self.hist[1], &self.hist[2]);
-        // Multibody ZMP of point masses: Σm((z̈+g)x − z·ẍ) / Σm(z̈+g).
-        let (mut nx, mut ny, mut den) = (0.0, 0.0, 0.0);
-        for (i, m) in self.masses.iter().enumerate() {
-            let p = cur.links[i];
-            let a = (next.links[i] - 2.0 * p + prev.links[i]) / dt2;
-            let w = m * (a.z + GRAVITY);
-            nx += w * p.x - m * p.z * a.x;
-            ny += w * p.y - m * p.z * a.y;
-            den += w;
-        }
-        let zmp = Vector2::new(nx / den, ny / den);
-        self.plan.support_polygon(&cur.state, &mut self.poly);
-        GaitTick {
-            index: k,
-            t: cur.t,
-            q: cur.q,
-            com: cur.com,
-            com_ref: cur.com_ref,
-            zmp_ref: cur.zmp_ref,
-            zmp_cart: cur.zmp_cart,
-            zmp,
-            zmp_margin: polygon_margin(&self.poly, &zmp),
-            zmp_ref_margin: polygon_margin(&self.poly, &cur.zmp_ref),
-            support: cur.state.support,
-            phase: cur.state.phase,
-            step: cur.state.step,
-            feet: cur.state.feet,
-            pelvis: cur.pelvis,
-        }
+        emit_tick(k, &self.hist, &self.masses, self.dt, &self.plan, &mut self.poly)
     }
 
     /// Fills `hist[slot]` with tick `k` (called once per tick, in order: it advances the preview controller).
@@ -560,6 +532,49 @@ pub(crate) fn max_feet_apart(model: &RobotModel, cfg: &GaitConfig) -> Result<f64
     }
     // In double support the feet are a step apart and the pelvis between them; keep 10 % for the COM's lead.
     Ok(2.0 * spare.sqrt() * 0.9)
+}
+
+/// The tick `hist[1]` as emitted, with its multibody ZMP from the link accelerations of `hist[0..3]` and its margins
+/// inside the support polygon of `plan` (`poly` is scratch space).
+pub(crate) fn emit_tick(
+    k: usize,
+    hist: &[Raw; 3],
+    masses: &[f64],
+    dt: f64,
+    plan: &FootstepPlan,
+    poly: &mut Vec<Vector2<f64>>,
+) -> GaitTick {
+    let dt2 = dt * dt;
+    let (prev, cur, next) = (&hist[0], &hist[1], &hist[2]);
+    // Multibody ZMP of point masses: Σm((z̈+g)x − z·ẍ) / Σm(z̈+g).
+    let (mut nx, mut ny, mut den) = (0.0, 0.0, 0.0);
+    for (i, m) in masses.iter().enumerate() {
+        let p = cur.links[i];
+        let a = (next.links[i] - 2.0 * p + prev.links[i]) / dt2;
+        let w = m * (a.z + GRAVITY);
+        nx += w * p.x - m * p.z * a.x;
+        ny += w * p.y - m * p.z * a.y;
+        den += w;
+    }
+    let zmp = Vector2::new(nx / den, ny / den);
+    plan.support_polygon(&cur.state, poly);
+    GaitTick {
+        index: k,
+        t: cur.t,
+        q: cur.q,
+        com: cur.com,
+        com_ref: cur.com_ref,
+        zmp_ref: cur.zmp_ref,
+        zmp_cart: cur.zmp_cart,
+        zmp,
+        zmp_margin: polygon_margin(poly, &zmp),
+        zmp_ref_margin: polygon_margin(poly, &cur.zmp_ref),
+        support: cur.state.support,
+        phase: cur.state.phase,
+        step: cur.state.step,
+        feet: cur.state.feet,
+        pelvis: cur.pelvis,
+    }
 }
 
 #[cfg(test)]

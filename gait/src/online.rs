@@ -21,9 +21,9 @@ use nalgebra::{Point3, Vector2, Vector3};
 
 use crate::config::{GaitConfig, GaitKind};
 use crate::error::GaitError;
-use crate::generator::{GaitTick, foot_shape, max_feet_apart, posture};
-use crate::plan::{Footstep, FootstepPlan, PlanState, Support, polygon_margin, side_index};
-use crate::preview::{CartAxis, GRAVITY, PreviewGains};
+use crate::generator::{GaitTick, Raw, emit_tick, foot_shape, max_feet_apart, posture};
+use crate::plan::{Footstep, FootstepPlan, PlanState, Support, side_index};
+use crate::preview::{CartAxis, PreviewGains};
 
 /// What the walker is asked to do.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -67,19 +67,6 @@ pub enum CommandRefused {
     NotFinite { field: &'static str, value: f64 },
     #[error("{field} = {value} is outside {lo}..={hi} ({limit})")]
     OutOfRange { field: &'static str, value: f64, lo: f64, hi: f64, limit: &'static str },
-}
-
-#[derive(Debug, Clone)]
-struct Raw {
-    t: f64,
-    state: PlanState,
-    q: JointVector,
-    com: Vector3<f64>,
-    com_ref: Vector2<f64>,
-    zmp_ref: Vector2<f64>,
-    zmp_cart: Vector2<f64>,
-    pelvis: Vector3<f64>,
-    links: Vec<Vector3<f64>>,
 }
 
 /// The online walker: one [`GaitTick`] per call of [`OnlineWalker::next_tick`], forever (standing while stopped).
@@ -372,36 +359,7 @@ impl OnlineWalker {
     }
 
     fn emit(&mut self, k: usize) -> GaitTick {
-        let dt2 = self.dt * self.dt;
-        let (prev, cur, next) = (&self.hist[0], &self.hist[1], &self.hist[2]);
-        let (mut nx, mut ny, mut den) = (0.0, 0.0, 0.0);
-        for (i, m) in self.masses.iter().enumerate() {
-            let p = cur.links[i];
-            let a = (next.links[i] - 2.0 * p + prev.links[i]) / dt2;
-            let w = m * (a.z + GRAVITY);
-            nx += w * p.x - m * p.z * a.x;
-            ny += w * p.y - m * p.z * a.y;
-            den += w;
-        }
-        let zmp = Vector2::new(nx / den, ny / den);
-        self.shape.support_polygon(&cur.state, &mut self.poly);
-        GaitTick {
-            index: k,
-            t: cur.t,
-            q: cur.q,
-            com: cur.com,
-            com_ref: cur.com_ref,
-            zmp_ref: cur.zmp_ref,
-            zmp_cart: cur.zmp_cart,
-            zmp,
-            zmp_margin: polygon_margin(&self.poly, &zmp),
-            zmp_ref_margin: polygon_margin(&self.poly, &cur.zmp_ref),
-            support: cur.state.support,
-            phase: cur.state.phase,
-            step: cur.state.step,
-            feet: cur.state.feet,
-            pelvis: cur.pelvis,
-        }
+        emit_tick(k, &self.hist, &self.masses, self.dt, &self.shape, &mut self.poly)
     }
 
     /// The cart-table COM height z_c [m].
