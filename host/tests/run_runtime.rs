@@ -359,3 +359,287 @@ fn physics_twin_stands_and_a_fall_trips_safety() {
         }
     }
 }
+
+/// Poses of a nav_msgs/Odometry topic: (stamp ns, pose).
+fn odometry_poses(msgs: &[McapMessage], topic: &str) -> Vec<(i64, nalgebra::Isometry3<f64>)> {
+    on(msgs, topic)
+        .map(|m| {
+            let o = m.decode::<msgs::ros::nav_msgs::Odometry>().unwrap();
+            let (p, q) = (o.pose.pose.position, o.pose.pose.orientation);
+            let iso = nalgebra::Isometry3::from_parts(
+                nalgebra::Translation3::new(p.x, p.y, p.z),
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
+            );
+            (msgs::Stamp::from_ros(o.header.stamp).nanos(), iso)
+        })
+        .collect()
+}
+
+/// A small dataset of the simulator (room, scripted walk, tiny camera): the recorded sensors a replay plays.
+fn recorded_dataset(dir: &Path, seconds: &str) -> PathBuf {
+    let sensors = std::fs::read_to_string(humanoid_tests::workspace_root().join("config/sensors.toml")).unwrap();
+    let small = sensors
+        .lines()
+        .map(|l| match l.split('=').next().map(str::trim) {
+            Some("width") => "width = 64".to_string(),
+            Some("height") => "height = 48".to_string(),
+            Some("fx") | Some("fy") => format!("{} = 61.5", l.split('=').next().unwrap().trim()),
+            Some("cx") => "cx = 32.0".to_string(),
+            Some("cy") => "cy = 24.0".to_string(),
+            _ if l.starts_with("rate_hz = 30.0") => "rate_hz = 2.0".to_string(),
+            _ => l.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let sp = dir.join("sensors_small.toml");
+    std::fs::write(&sp, small).unwrap();
+    let bag = dir.join("dataset.mcap");
+    let out = Command::new(bin())
+        .args(["sim", "record", "--world", "room", "--duration", seconds, "--seed", "3", "--sensors"])
+        .arg(&sp)
+        .arg("--out")
+        .arg(&bag)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sim record: {}", String::from_utf8_lossy(&out.stderr));
+    bag
+}
+
+/// `--sensors-from`: a recording's IMU and LiDAR drive the odometry on the run's clock. The simulated robot stands
+/// still, so every metre the odometry reports comes from the recording — and it must follow the recording's own
+/// ground truth. The run's log is then a recording like any other: `humanoid replay` reproduces it.
+#[test]
+fn recorded_sensors_drive_the_odometry_of_a_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = recorded_dataset(dir.path(), "9");
+    let cfg = config(dir.path(), true, true, "");
+    let log = dir.path().join("run.mcap");
+    let (o, v) = run(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--sim",
+        "--no-ros",
+        "--duration",
+        "9",
+        "--sensors-from",
+        bag.to_str().unwrap(),
+        "--mcap",
+        log.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(v["sensor_source"], "replay", "{v}");
+    assert_eq!(v["steps"], 0, "the robot itself stands: {v}");
+    let bag_msgs = messages(&bag);
+    let run_msgs = messages(&log);
+    let n_imu = on(&bag_msgs, "/imu/data").count() as u64;
+    let n_lidar = on(&bag_msgs, "/lidar/points").count() as u64;
+    assert_eq!(v["imu_samples"].as_u64(), Some(n_imu), "every recorded IMU sample played: {v}");
+    assert_eq!(v["lidar_frames"].as_u64(), Some(n_lidar), "every recorded frame played: {v}");
+    assert!(v["sensor_report"].as_str().unwrap().contains("played to its end"), "{v}");
+
+    // The recording's time line mapped onto the run's: the first IMU sample of each.
+    let first_imu = |m: &[McapMessage]| {
+        let s = on(m, "/imu/data").next().unwrap().decode::<sensor_msgs::Imu>().unwrap();
+        msgs::Stamp::from_ros(s.header.stamp).nanos()
+    };
+    let offset = first_imu(&run_msgs) - first_imu(&bag_msgs);
+    let truth = odometry_poses(&bag_msgs, "/ground_truth/odom");
+    let odom = odometry_poses(&run_msgs, "/odom");
+    assert!(odom.len() as u64 + 15 >= n_lidar, "a pose for (nearly) every frame: {} of {n_lidar}", odom.len());
+    let truth_at = |t: i64| truth.iter().min_by_key(|(s, _)| (s - t).abs()).map(|(s, p)| ((s - t).abs(), *p)).unwrap();
+    let (d0, g0) = truth_at(odom[0].0 - offset);
+    assert!(d0 < 5_000_000, "ground truth near the first pose ({d0} ns)");
+    let (mut worst, mut travelled) = (0.0f64, 0.0f64);
+    for (t, p) in &odom {
+        let (d, g) = truth_at(t - offset);
+        assert!(d < 5_000_000, "ground truth near {t} ({d} ns)");
+        let rel_truth = g0.inverse() * g;
+        let rel_odom = odom[0].1.inverse() * p;
+        worst = worst.max((rel_truth.translation.vector - rel_odom.translation.vector).norm());
+        travelled = travelled.max(rel_truth.translation.vector.norm());
+    }
+    println!(
+        "replayed odometry: {} poses, truth travelled {travelled:.3} m, worst relative error {worst:.4} m",
+        odom.len()
+    );
+    assert!(travelled > 0.3, "the recording walks: {travelled:.3} m");
+    assert!(worst < 0.05, "the odometry follows the recording's truth: worst {worst:.4} m over {travelled:.3} m");
+
+    let out = Command::new(bin()).args(["replay", log.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(r["identical"], true, "{r}");
+}
+
+/// A recording that cannot feed the sensors is refused before anything moves, and no log is started.
+#[test]
+fn an_unusable_sensor_recording_is_refused_before_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), false, false, "");
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    // A real recording without LiDAR: a run's log with the LiDAR off.
+    let no_lidar = dir.path().join("no_lidar.mcap");
+    let (o, _) = run(&["--config", cfg.to_str().unwrap(), "--sim", "--no-ros", "--duration", "1", "--mcap"]
+        .into_iter()
+        .chain([no_lidar.to_str().unwrap(), "--json"])
+        .collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (bag, why) in [(&junk, "not a readable MCAP"), (&no_lidar, "no LiDAR frames")] {
+        let log = dir.path().join("refused.mcap");
+        let o = Command::new(bin())
+            .args(["run", "--config", cfg.to_str().unwrap(), "--sim", "--no-ros", "--duration", "2", "--sensors-from"])
+            .arg(bag)
+            .arg("--mcap")
+            .arg(&log)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{} must be refused", bag.display());
+        assert!(err.contains("--sensors-from") && err.contains(why), "the error names the flag and the reason: {err}");
+        assert!(!log.exists() && !log.with_extension("mcap.part").exists(), "no log for a refused run");
+    }
+}
+
+/// `--port`: the runtime's real-robot path — the serial driver on the wall clock — against the simulated servos
+/// served on a pseudo-terminal (`humanoid servo sim --pty`), with the sensors played from a recording. The timeouts
+/// are generous (a loaded CI machine schedules the pty's two ends late); what is checked is that the whole path works:
+/// every servo answers, the walk is commanded and made, the recorded sensors reach the odometry and the log.
+#[test]
+fn the_real_robot_path_walks_the_servos_on_a_pty() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let bag = recorded_dataset(dir.path(), "6");
+    let cfg = config(
+        dir.path(),
+        true,
+        true,
+        "[bus]\nlatency_ms = 20.0\nretries = 2\n[safety]\nwatchdog_overruns = 100000\nwatchdog_max_late_ms = 10000.0\n\
+         max_missed_replies = 10\n",
+    );
+    let mut sim = Command::new(bin())
+        .args(["servo", "sim", "--pty", "--return-delay-us", "0", "--duration", "60"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut path = String::new();
+    std::io::BufReader::new(sim.stdout.take().unwrap()).read_line(&mut path).unwrap();
+    let path = path.trim().to_string();
+    assert!(path.starts_with("/dev/"), "the simulator prints its pty first: {path:?}");
+    let log = dir.path().join("robot.mcap");
+    let (o, v) = run(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--port",
+        &path,
+        "--no-ros",
+        "--duration",
+        "6",
+        "--cmd",
+        "0:0.06,0",
+        "--sensors-from",
+        bag.to_str().unwrap(),
+        "--mcap",
+        log.to_str().unwrap(),
+        "--json",
+    ]);
+    let _ = sim.kill();
+    let _ = sim.wait();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(v["simulated"], false, "{v}");
+    assert_eq!(v["safety_trip"], Value::Null, "{v}");
+    assert!(v["steps"].as_u64().unwrap() >= 4, "the walk ran over the serial bus: {v}");
+    assert!(v["distance_x_m"].as_f64().unwrap() > 0.05, "{v}");
+    assert_eq!(v["sensor_source"], "replay", "{v}");
+    assert!(v["lidar_frames"].as_u64().unwrap() >= 20, "{v}");
+    assert!(v["odom_poses"].as_u64().unwrap() >= 5, "{v}");
+    // The servos really moved: the measured knees differ between the first and the last joint state.
+    let m = messages(&log);
+    let js: Vec<sensor_msgs::JointState> = on(&m, "/joint_states").map(|x| x.decode().unwrap()).collect();
+    assert!(js.len() > 300, "{} joint states", js.len());
+    let knee = js[0].name.iter().position(|n| n.contains("knee")).expect("a knee joint");
+    let moved = js.iter().map(|j| (j.position[knee] - js[0].position[knee]).abs()).fold(0.0, f64::max);
+    assert!(moved > 0.2, "the knee measured through the pty moved {moved:.3} rad");
+    assert_eq!(McapExtras::read(&log).unwrap().metadata("run").unwrap()["source"], "robot");
+}
+
+/// `gs.enabled`: the Gaussian map runs on its own thread beside the odometry. Each recorded image is placed by the
+/// odometry and the recorded head joints (the head-compensated extrinsic), tracked against the map and mapped; the
+/// tracked camera poses go to `/gs/camera_pose` and must follow the recording's true camera.
+#[test]
+fn gaussian_tracking_runs_beside_the_odometry() {
+    let dir = tempfile::tempdir().unwrap();
+    let bag = recorded_dataset(dir.path(), "9");
+    let map = dir.path().join("map.ply");
+    let gs = humanoid_tests::workspace_root().join("config/gs.toml");
+    let cfg = config(dir.path(), true, true, &format!("[gs]\nenabled = true\nscale = 1.0\nmap_out = {map:?}\n"));
+    // The map's parameters: one more key in the generated [files] table.
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen("[files]\n", &format!("[files]\ngs = {gs:?}\n"), 1);
+    std::fs::write(&cfg, text).unwrap();
+    let log = dir.path().join("run.mcap");
+    let (o, v) = run(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--sim",
+        "--no-ros",
+        "--duration",
+        "9",
+        "--sensors-from",
+        bag.to_str().unwrap(),
+        "--mcap",
+        log.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let g = &v["gaussian_map"];
+    println!("gaussian map: {g}");
+    let frames = g["frames"].as_u64().unwrap();
+    assert!(frames >= 12, "most of the 18 images mapped: {g}");
+    assert_eq!(g["dropped"], 0, "simulation waits for the map: {g}");
+    assert!(g["gaussians"].as_u64().unwrap() > 500, "{g}");
+    let ply = std::fs::read(&map).expect("the map is written");
+    assert!(ply.starts_with(b"ply\n"), "a PLY file");
+
+    let run_msgs = messages(&log);
+    let bag_msgs = messages(&bag);
+    assert_eq!(on(&run_msgs, "/camera/image_raw").count(), on(&bag_msgs, "/camera/image_raw").count());
+    let tracked: Vec<geometry_msgs::PoseStamped> =
+        on(&run_msgs, "/gs/camera_pose").map(|m| m.decode().unwrap()).collect();
+    assert_eq!(tracked.len() as u64, frames, "one pose per mapped image");
+
+    // The true camera: the recording's base pose times the head chain at the recorded head joints.
+    let model = kinematics::RobotModel::load(&humanoid_tests::workspace_root().join("config/robot.toml")).unwrap();
+    let first_imu = |m: &[McapMessage]| {
+        let s = on(m, "/imu/data").next().unwrap().decode::<sensor_msgs::Imu>().unwrap();
+        msgs::Stamp::from_ros(s.header.stamp).nanos()
+    };
+    let offset = first_imu(&run_msgs) - first_imu(&bag_msgs);
+    let truth = odometry_poses(&bag_msgs, "/ground_truth/odom");
+    let head: Vec<(i64, f64, f64)> = on(&bag_msgs, "/joint_states")
+        .map(|m| {
+            let js: sensor_msgs::JointState = m.decode().unwrap();
+            let at = |n: &str| js.position[js.name.iter().position(|x| x == n).unwrap()];
+            (msgs::Stamp::from_ros(js.header.stamp).nanos(), at("head_pan"), at("head_tilt"))
+        })
+        .collect();
+    let nearest = |t: i64| truth.iter().min_by_key(|(s, _)| (s - t).abs()).unwrap().1;
+    let head_at = |t: i64| *head.iter().min_by_key(|(s, _, _)| (s - t).abs()).unwrap();
+    let true_camera = |t: i64| {
+        let (_, pan, tilt) = head_at(t);
+        nearest(t) * model.t_base_camera(pan, tilt)
+    };
+    let pose = |p: &geometry_msgs::PoseStamped| msgs::convert::pose_from_ros(&p.pose);
+    let t0 = msgs::Stamp::from_ros(tracked[0].header.stamp).nanos() - offset;
+    let (c0, e0) = (true_camera(t0), pose(&tracked[0]));
+    let mut worst = (0.0f64, 0.0f64);
+    for p in &tracked {
+        let t = msgs::Stamp::from_ros(p.header.stamp).nanos() - offset;
+        let d = (c0.inverse() * true_camera(t)).inverse() * (e0.inverse() * pose(p));
+        worst = (worst.0.max(d.translation.vector.norm()), worst.1.max(d.rotation.angle().to_degrees()));
+    }
+    println!("tracked camera vs truth (relative to the first image): worst {:.4} m, {:.3} deg", worst.0, worst.1);
+    assert!(worst.0 < 0.06 && worst.1 < 3.0, "the tracked camera follows the true one: {worst:?}");
+}

@@ -1,5 +1,6 @@
-//! `humanoid run`: the robot's runtime — the servo loop, the sensors (simulated for now), the odometry, ROS 2, the
-//! MCAP log and the safety stops — on the simulated robot (`--sim`, simulated time) or the real one (`--port`).
+//! `humanoid run`: the robot's runtime — the servo loop, the sensors (simulated, or played from a recording with
+//! `--sensors-from`), the odometry, ROS 2, the MCAP log and the safety stops — on the simulated robot (`--sim`,
+//! simulated time) or the real one (`--port`).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -29,9 +30,9 @@ pub struct RunArgs {
     /// Serial device of the servo bus (the real robot, or a simulator's /dev/pts/N).
     #[arg(long)]
     pub port: Option<String>,
-    /// Line rate of --port.
-    #[arg(long, default_value_t = 1_000_000)]
-    pub baud: u32,
+    /// Line rate of --port (default: the config's bus.baud).
+    #[arg(long)]
+    pub baud: Option<u32>,
     /// Simulated seconds per wall second with --sim (0: as fast as possible); overrides clock.sim_speed.
     #[arg(long)]
     pub speed: Option<f64>,
@@ -41,6 +42,13 @@ pub struct RunArgs {
     /// Record the run as MCAP (written as FILE.part until the run ends).
     #[arg(long = "mcap", visible_alias = "record", value_name = "run.mcap")]
     pub mcap: Option<PathBuf>,
+    /// Play the IMU and LiDAR of this MCAP recording (`humanoid sim record`, a `humanoid run` log, the robot's own
+    /// recording) instead of simulating them: they feed the odometry, the log and ROS 2 on the run's clock.
+    #[arg(long, value_name = "run.mcap")]
+    pub sensors_from: Option<PathBuf>,
+    /// Start the replay this many seconds into the recording.
+    #[arg(long, value_name = "S", default_value_t = 0.0, requires = "sensors_from")]
+    pub sensors_start: f64,
     /// Walk commands at walk times: `T:FORWARD_M_S,LATERAL_M` (repeatable), e.g. `--cmd 1:0.06,0 --cmd 8:0,0`.
     #[arg(long = "cmd", value_name = "T:V,L", allow_hyphen_values = true)]
     pub cmd: Vec<String>,
@@ -50,7 +58,8 @@ pub struct RunArgs {
     /// No ROS 2 node (the log and the loop only).
     #[arg(long)]
     pub no_ros: bool,
-    /// The simulated servos' return delay [µs] (overrides sim.return_delay_us).
+    /// The servos' return delay [µs]: the simulated ones' (sim.return_delay_us) or, with --port, what the real ones
+    /// are set to (bus.return_delay_us).
     #[arg(long)]
     pub return_delay_us: Option<u32>,
     /// Print the summary as one JSON line.
@@ -82,6 +91,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     if let Some(rd) = args.return_delay_us {
         cfg.sim.return_delay_us = rd;
+        cfg.bus.return_delay_us = rd;
     }
     cfg.validate()?;
     if let Some(d) = args.duration
@@ -103,10 +113,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let conn = Connection {
             port: Some(port.clone()),
             sim: false,
-            baud: args.baud,
-            return_delay_us: Some(0),
-            latency_ms: 1.0,
-            retries: 0,
+            baud: args.baud.unwrap_or(cfg.bus.baud),
+            return_delay_us: Some(cfg.bus.return_delay_us),
+            latency_ms: cfg.bus.latency_ms,
+            retries: cfg.bus.retries,
             backend: crate::cmd::servo::Backend::Native,
         };
         BusSource::Open(open_bus(&conn)?.bus)
@@ -133,6 +143,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
         script,
         stop,
         ros: !args.no_ros,
+        sensors_from: args.sensors_from.clone(),
+        sensors_start: args.sensors_start,
     })?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);

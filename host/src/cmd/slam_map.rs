@@ -331,6 +331,11 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
         Ok(())
     };
 
+    // Full frames: a run log's /livox/lidar (its /lidar/points is downsampled), else a dataset's /lidar/points.
+    let lidar_topic = msgs::McapSummary::read(&a.bag)
+        .ok()
+        .and_then(|s| crate::runtime::sensors::full_lidar_topic(&s))
+        .unwrap_or("/lidar/points");
     let t_start = Instant::now();
     for m in McapReader::open(&a.bag)? {
         if acc.frames >= max_frames {
@@ -343,7 +348,7 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
                     lio.push_imu(&ImuSample::from_ros(&m.decode::<sensor_msgs::Imu>()?));
                 }
             }
-            "/lidar/points" => {
+            t if t == lidar_topic => {
                 let f = LidarFrame::from_pointcloud2(&m.decode::<sensor_msgs::PointCloud2>()?)?;
                 let end = f.time_span().map_or(f.stamp, |s| s.1);
                 match &mut prior {

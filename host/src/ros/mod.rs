@@ -30,6 +30,7 @@ pub enum RosOut {
     Zmp(geometry_msgs::PointStamped),
     Com(geometry_msgs::PointStamped),
     Clock(rosgraph_msgs::Clock),
+    GsPose(geometry_msgs::PoseStamped),
 }
 
 /// The loop's handle on the bridge.
@@ -98,6 +99,7 @@ struct Pubs {
     zmp: Publisher<geometry_msgs::PointStamped>,
     com: Publisher<geometry_msgs::PointStamped>,
     clock: Publisher<rosgraph_msgs::Clock>,
+    gs_pose: Publisher<geometry_msgs::PoseStamped>,
 }
 
 impl RosBridge {
@@ -134,6 +136,7 @@ impl RosBridge {
             zmp: publisher!(geometry_msgs::PointStamped, "gait/zmp"),
             com: publisher!(geometry_msgs::PointStamped, "gait/com"),
             clock: publisher!(rosgraph_msgs::Clock, "clock"),
+            gs_pose: publisher!(geometry_msgs::PoseStamped, "gs/camera_pose"),
         };
         let cmd_topic = node
             .create_topic(&ros_name("cmd_walk")?, type_name::<geometry_msgs::Twist>(), &q)
@@ -212,6 +215,7 @@ fn publish(p: &Pubs, m: RosOut) {
         RosOut::Zmp(m) => p.zmp.publish(m).map_err(|e| format!("{e:?}")),
         RosOut::Com(m) => p.com.publish(m).map_err(|e| format!("{e:?}")),
         RosOut::Clock(m) => p.clock.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::GsPose(m) => p.gs_pose.publish(m).map_err(|e| format!("{e:?}")),
     };
     if let Err(e) = r {
         // A reliable writer with a full window drops this sample rather than stall; the next one follows.

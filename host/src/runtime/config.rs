@@ -18,8 +18,10 @@ pub struct RuntimeConfig {
     pub files: FilesConfig,
     pub command: gait::CommandLimits,
     pub safety: SafetyConfig,
+    pub bus: PortConfig,
     pub sim: SimConfig,
     pub odometry: OdometryConfig,
+    pub gs: GaussianConfig,
     pub ros: RosConfig,
     pub log: LogConfig,
 }
@@ -49,6 +51,8 @@ pub struct FilesConfig {
     pub gait: PathBuf,
     /// The odometry's parameters; absent: `slam::lio` defaults.
     pub lio: Option<PathBuf>,
+    /// The Gaussian map's parameters; absent: `slam::gs` defaults.
+    pub gs: Option<PathBuf>,
 }
 
 /// What to do once the gait is stopped by a fault.
@@ -79,6 +83,21 @@ pub struct SafetyConfig {
     pub stop_timeout_s: f64,
 }
 
+/// The real bus (`--port`): what the servos are set to and what the adapter adds, for the reply timeouts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PortConfig {
+    /// Line rate [baud] (`--baud` overrides).
+    pub baud: u32,
+    /// The servos' return delay as written in their register 7 [µs]: 0 on the walking robot (the factory 500 µs
+    /// makes a read-write cycle 11.3 ms, longer than a 10 ms tick).
+    pub return_delay_us: u32,
+    /// Adapter latency added to every timeout [ms] (an FTDI with latency_timer = 1: 1 ms).
+    pub latency_ms: f64,
+    /// Extra attempts after a lost or garbled reply, within the tick.
+    pub retries: u8,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
@@ -89,12 +108,28 @@ pub struct SimConfig {
     pub return_delay_us: u32,
     /// The LiDAR is simulated (the heaviest part of a sim run); off: IMU only.
     pub lidar: bool,
+    /// The head camera is rendered (at the sensors config's resolution and rate; on whenever `gs.enabled`).
+    pub camera: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OdometryConfig {
     pub enabled: bool,
+}
+
+/// Gaussian tracking and mapping (`slam::gs`) beside the odometry: each camera image, placed by the odometry and the
+/// head joints, is tracked against the map and then mapped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaussianConfig {
+    pub enabled: bool,
+    /// Image scale for the map (0.5: 320×240 from the D435i's 640×480).
+    pub scale: f64,
+    /// Every n-th camera image goes to the map thread.
+    pub every: u32,
+    /// Write the final map here (the common 3DGS PLY layout); relative to the config file.
+    pub map_out: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -135,7 +170,7 @@ impl Default for ClockConfig {
 
 impl Default for FilesConfig {
     fn default() -> Self {
-        FilesConfig { robot: "robot.toml".into(), gait: "gait.toml".into(), lio: None }
+        FilesConfig { robot: "robot.toml".into(), gait: "gait.toml".into(), lio: None, gs: None }
     }
 }
 
@@ -153,6 +188,12 @@ impl Default for SafetyConfig {
     }
 }
 
+impl Default for PortConfig {
+    fn default() -> Self {
+        PortConfig { baud: 1_000_000, return_delay_us: 0, latency_ms: 1.0, retries: 0 }
+    }
+}
+
 impl Default for SimConfig {
     fn default() -> Self {
         SimConfig {
@@ -161,6 +202,7 @@ impl Default for SimConfig {
             seed: 1,
             return_delay_us: 0,
             lidar: true,
+            camera: false,
         }
     }
 }
@@ -168,6 +210,12 @@ impl Default for SimConfig {
 impl Default for OdometryConfig {
     fn default() -> Self {
         OdometryConfig { enabled: true }
+    }
+}
+
+impl Default for GaussianConfig {
+    fn default() -> Self {
+        GaussianConfig { enabled: false, scale: 0.5, every: 1, map_out: None }
     }
 }
 
@@ -222,7 +270,7 @@ impl RuntimeConfig {
         };
         abs(&mut self.files.robot);
         abs(&mut self.files.gait);
-        if let Some(p) = &mut self.files.lio {
+        for p in [&mut self.files.lio, &mut self.files.gs, &mut self.gs.map_out].into_iter().flatten() {
             abs(p);
         }
         abs(&mut self.sim.world);
@@ -267,8 +315,27 @@ impl RuntimeConfig {
             (0.5..=60.0).contains(&f.stop_timeout_s),
             "must be 0.5..=60 s",
         )?;
+        let b = &self.bus;
+        if b.return_delay_us > 508 {
+            bail!("host config key `bus.return_delay_us` = {}: must be 0..=508 (register 7 × 2 µs)", b.return_delay_us);
+        }
+        if b.baud == 0 {
+            bail!("host config key `bus.baud` = 0: must be a line rate");
+        }
+        check("bus.latency_ms", b.latency_ms, (0.0..=100.0).contains(&b.latency_ms), "must be 0..=100 ms")?;
+        if b.retries > 5 {
+            bail!("host config key `bus.retries` = {}: must be 0..=5", b.retries);
+        }
         if self.sim.return_delay_us > 508 {
             bail!("host config key `sim.return_delay_us` = {}: must be 0..=508", self.sim.return_delay_us);
+        }
+        let g = &self.gs;
+        check("gs.scale", g.scale, g.scale > 0.0 && g.scale <= 1.0, "must be in (0, 1]")?;
+        if g.every == 0 {
+            bail!("host config key `gs.every` = 0: must be at least 1");
+        }
+        if g.enabled && !self.odometry.enabled {
+            bail!("host config key `gs.enabled` = true needs `odometry.enabled` = true (the map is placed by it)");
         }
         if self.ros.lidar_stride == 0 || self.ros.state_every == 0 {
             bail!("host config keys `ros.lidar_stride` and `ros.state_every` must be at least 1");

@@ -31,10 +31,11 @@ use servo_ctl::{Bus, BusConfig, Goal, ServoBus, ServoOps, StateFields, StatusBit
 
 use super::clock::{Clock, SimClock, SimClockTransport, WallClock};
 use super::config::{FaultAction, RuntimeConfig};
+use super::gaussian::{self, GsPlacer, GsSummary, GsThread};
 use super::log::{Attachment, LogSender, Logger};
 use super::odometry::{self, Odometry};
 use super::safety::{Limiter, ServoMonitor, Trip, Watchdog};
-use super::sensors::{PoseSample, SensorEvent, SensorSim};
+use super::sensors::{BagSensors, PoseSample, SensorEvent, SensorFeed, SensorSim};
 use super::timing::Timing;
 use crate::ros::{RosBridge, RosOut, RosSender};
 
@@ -155,6 +156,10 @@ pub struct RunOptions {
     /// Stop requests (signals) counted by the caller's handler: 1 = safe stop, 2 = stop now.
     pub stop: Arc<AtomicU32>,
     pub ros: bool,
+    /// Play the sensors of this recording (from `sensors_start` seconds into it) instead of simulating them; on the
+    /// robot, the sensor source until the device drivers exist.
+    pub sensors_from: Option<PathBuf>,
+    pub sensors_start: f64,
 }
 
 /// A command or safety event, as logged on `/runtime/events`.
@@ -186,10 +191,16 @@ pub struct RunSummary {
     pub safety_trip: Option<Trip>,
     pub stopped_by: &'static str,
     pub final_phase: &'static str,
+    /// Where the IMU and LiDAR came from: `sim`, `replay` (a recording) or `none`.
+    pub sensor_source: &'static str,
+    /// What the sensor feed reported at the end (the replay's counts, skipped messages, the recording's end).
+    pub sensor_report: Option<String>,
     pub imu_samples: u64,
     pub lidar_frames: u64,
     pub odom_poses: u64,
     pub odom_skipped: u64,
+    /// The Gaussian map thread (`gs.enabled`).
+    pub gaussian_map: Option<GsSummary>,
     pub log_messages: u64,
     pub log_dropped: u64,
     pub ros_dropped: u64,
@@ -274,32 +285,33 @@ fn event(events: &mut Vec<Event>, out: &Out, stamp: Stamp, t: f64, kind: &'stati
     events.push(e);
 }
 
-/// The sensor thread's input and handle (it returns the IMU samples and LiDAR frames it made).
-type SensorThread = (Sender<PoseSample>, JoinHandle<Result<(u64, u64)>>);
+/// The sensor thread's input and handle (it returns the IMU samples and LiDAR frames it made, and the feed's report).
+type SensorThread = (Sender<PoseSample>, JoinHandle<Result<(u64, u64, Option<String>)>>);
 
 /// What the loop runs on: its clock, the bus, the simulated bus (for faults) and the faults to inject.
 type Plant = (Box<dyn Clock>, Box<dyn ServoBus>, Option<SharedBus>, Vec<FaultAt>);
 
 struct Threads {
     sensors: Option<SensorThread>,
-    odom: Option<JoinHandle<(u64, u64)>>,
+    /// Returns the poses, the skipped frames and the images the map could not place.
+    odom: Option<JoinHandle<(u64, u64, u64)>>,
+    gs: Option<GsThread>,
 }
 
 fn start_sensors(
-    sim: SensorSim,
+    mut feed: Box<dyn SensorFeed>,
     odom_tx: Option<Sender<SensorEvent>>,
     out: Out,
     stride: u32,
     blocking: bool,
 ) -> Result<SensorThread> {
     let (tx, rx) = bounded::<PoseSample>(256);
-    let mut sim = sim;
     let h = std::thread::Builder::new()
         .name("sensors".into())
         .spawn(move || {
             let (mut n_imu, mut n_lidar) = (0u64, 0u64);
             for s in rx.iter() {
-                sim.push(s, &mut |e| {
+                feed.push(s, &mut |e| {
                     // The odometry gets exactly what the log keeps (decoded back from the logged message), so a
                     // replay from the log feeds it bit for bit the same input.
                     let e = match e {
@@ -310,6 +322,12 @@ fn start_sensors(
                             let back = ImuSample::from_ros(&m);
                             out.ros.send(RosOut::Imu(Box::new(m)));
                             SensorEvent::Imu(back)
+                        }
+                        SensorEvent::Camera(c) => {
+                            out.log("/camera/image_raw", c.image.stamp, &c.image.to_ros());
+                            let info = c.intrinsics.to_camera_info(c.image.stamp, &c.image.frame_id);
+                            out.log("/camera/camera_info", c.image.stamp, &info);
+                            SensorEvent::Camera(c)
                         }
                         SensorEvent::Lidar(f) => {
                             n_lidar += 1;
@@ -342,21 +360,34 @@ fn start_sensors(
                     }
                 });
             }
-            Ok((n_imu, n_lidar))
+            Ok((n_imu, n_lidar, feed.report()))
         })
         .context("starting the sensor thread")?;
     Ok((tx, h))
 }
 
-fn start_odometry(mut odo: Odometry, rx: Receiver<SensorEvent>, out: Out) -> Result<JoinHandle<(u64, u64)>> {
+fn start_odometry(
+    mut odo: Odometry,
+    rx: Receiver<SensorEvent>,
+    out: Out,
+    mut gs: Option<GsPlacer>,
+) -> Result<JoinHandle<(u64, u64, u64)>> {
     std::thread::Builder::new()
         .name("odometry".into())
         .spawn(move || {
             for e in rx.iter() {
                 match e {
                     SensorEvent::Imu(s) => odo.push_imu(&s),
+                    SensorEvent::Camera(c) => {
+                        if let Some(g) = &mut gs {
+                            g.on_camera(c);
+                        }
+                    }
                     SensorEvent::Lidar(f) => {
                         if let Some(p) = odo.push_lidar(&f) {
+                            if let Some(g) = &mut gs {
+                                g.on_pose(p.stamp, &p.t_odom_base, |c, r| odo.map_points_near(c, r));
+                            }
                             let m = odometry::to_ros(&p);
                             out.log("/odom", p.stamp, &m);
                             let t =
@@ -368,7 +399,7 @@ fn start_odometry(mut odo: Odometry, rx: Receiver<SensorEvent>, out: Out) -> Res
                     }
                 }
             }
-            (odo.poses, odo.skipped)
+            (odo.poses, odo.skipped, gs.map_or(0, |g| g.unplaced()))
         })
         .context("starting the odometry thread")
 }
@@ -427,9 +458,39 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     faults.sort_by(|a, b| a.t.total_cmp(&b.t));
     let t0 = clock.now();
 
+    // The sensor feed first: a recording that cannot be played is refused before the log or any motion starts.
+    let mut t_world_odom = Isometry3::identity();
+    let feed: Option<Box<dyn SensorFeed>> = match (&opts.sensors_from, simulated) {
+        (Some(bag), _) => {
+            let b = BagSensors::open(bag, opts.sensors_start, cfg.gs.enabled)?;
+            tracing::info!(
+                "sensors: replaying {} ({} and {})",
+                bag.display(),
+                b.lidar_topic(),
+                super::sensors::IMU_TOPIC
+            );
+            Some(Box::new(b))
+        }
+        (None, true) => {
+            let camera = cfg.sim.camera || cfg.gs.enabled;
+            let mut sim =
+                SensorSim::new(&cfg.sim.sensors, &cfg.sim.world, &model, cfg.sim.seed, cfg.sim.lidar, camera, dt)?;
+            if physics.is_some() {
+                sim.use_external_imu();
+            }
+            t_world_odom = sim.t_world_odom();
+            Some(Box::new(sim))
+        }
+        (None, false) => None,
+    };
+    let sensor_source = match (&opts.sensors_from, &feed) {
+        (Some(_), _) => "replay",
+        (None, Some(_)) => "sim",
+        (None, None) => "none",
+    };
     // Threads: log, ROS 2, odometry, sensors.
     let logger = match &opts.log {
-        Some(path) => Some(start_log(path, cfg, &opts.cfg_text, simulated)?),
+        Some(path) => Some(start_log(path, cfg, &opts.cfg_text, simulated, opts.sensors_from.as_deref())?),
         None => None,
     };
     let mut log = logger.as_ref().map_or_else(LogSender::none, |l| l.sender());
@@ -441,23 +502,36 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         None
     };
     let out = Out { log, ros: ros.as_ref().map_or_else(RosSender::none, |r| r.sender()) };
-    let mut threads = Threads { sensors: None, odom: None };
-    let mut t_world_odom = Isometry3::identity();
-    if simulated {
-        let mut sim = SensorSim::new(&cfg.sim.sensors, &cfg.sim.world, &model, cfg.sim.seed, cfg.sim.lidar, dt)?;
-        if physics.is_some() {
-            sim.use_external_imu();
-        }
-        t_world_odom = sim.t_world_odom();
+    let mut threads = Threads { sensors: None, odom: None, gs: None };
+    if let Some(feed) = feed {
         let odom_tx = if cfg.odometry.enabled {
             let odo = Odometry::new(cfg.files.lio.as_deref(), model.t_base_imu(), model.t_base_lidar())?;
             let (tx, rx) = bounded::<SensorEvent>(1024);
-            threads.odom = Some(start_odometry(odo, rx, out.clone())?);
+            let placer = if cfg.gs.enabled {
+                let o = out.clone();
+                let (placer, thread) = gaussian::start(
+                    &model,
+                    cfg.files.gs.as_deref(),
+                    cfg.gs.scale,
+                    cfg.gs.every,
+                    cfg.gs.map_out.clone(),
+                    simulated,
+                    move |stamp, pose| {
+                        o.log("/gs/camera_pose", stamp, &pose);
+                        o.ros.send(RosOut::GsPose(pose));
+                    },
+                )?;
+                threads.gs = Some(thread);
+                Some(placer)
+            } else {
+                None
+            };
+            threads.odom = Some(start_odometry(odo, rx, out.clone(), placer)?);
             Some(tx)
         } else {
             None
         };
-        threads.sensors = Some(start_sensors(sim, odom_tx, out.clone(), cfg.ros.lidar_stride, true)?);
+        threads.sensors = Some(start_sensors(feed, odom_tx, out.clone(), cfg.ros.lidar_stride, simulated)?);
     }
 
     // Static transforms once.
@@ -753,7 +827,13 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                     (t_world_odom * Isometry3::from_parts(Translation3::from(pelvis), Default::default()), Vec::new())
                 }
             };
-            let _ = tx.send(PoseSample { stamp, t_world_base, joints: q_meas, imu });
+            let pose = PoseSample { stamp, t_world_base, joints: q_meas, imu };
+            // Simulated time waits for the sensors; the robot's loop never does (a full queue drops the tick).
+            if simulated {
+                let _ = tx.send(pose);
+            } else {
+                let _ = tx.try_send(pose);
+            }
         }
         if let Some(r) = &physics
             && hil_sim::physics::lock(r).fallen()
@@ -800,17 +880,29 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     // Wind down: the threads drain in order (sensors → odometry → ROS, log).
     let end = clock.now();
     let (mut imu_n, mut lidar_n, mut odom_n, mut odom_skip) = (0, 0, 0, 0);
+    let mut sensor_report = None;
     if let Some((tx, h)) = threads.sensors.take() {
         drop(tx);
-        if let Ok(Ok((a, b))) = h.join() {
-            (imu_n, lidar_n) = (a, b);
+        if let Ok(Ok((a, b, r))) = h.join() {
+            (imu_n, lidar_n, sensor_report) = (a, b, r);
         }
     }
+    let mut unplaced = 0;
     if let Some(h) = threads.odom.take()
-        && let Ok((a, b)) = h.join()
+        && let Ok((a, b, c)) = h.join()
     {
-        (odom_n, odom_skip) = (a, b);
+        (odom_n, odom_skip, unplaced) = (a, b, c);
     }
+    let gaussian_map = match threads.gs.take() {
+        Some(g) => match g.finish(unplaced) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                tracing::error!("Gaussian map: {e:#}");
+                None
+            }
+        },
+        None => None,
+    };
     let ros_dropped = out.ros.dropped();
     if let Some(r) = ros {
         r.stop();
@@ -836,10 +928,13 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         safety_trip: trip,
         stopped_by,
         final_phase: if last_tick.as_ref().is_some_and(|t| t.support != Support::Double) { "swing" } else { "double" },
+        sensor_source,
+        sensor_report,
         imu_samples: imu_n,
         lidar_frames: lidar_n,
         odom_poses: odom_n,
         odom_skipped: odom_skip,
+        gaussian_map,
         log_messages: 0,
         log_dropped: out.log.dropped(),
         ros_dropped,
@@ -855,7 +950,13 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     Ok(summary)
 }
 
-fn start_log(path: &std::path::Path, cfg: &RuntimeConfig, cfg_text: &str, simulated: bool) -> Result<Logger> {
+fn start_log(
+    path: &std::path::Path,
+    cfg: &RuntimeConfig,
+    cfg_text: &str,
+    simulated: bool,
+    sensors_from: Option<&std::path::Path>,
+) -> Result<Logger> {
     let read = |p: &std::path::Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     let mut attachments: Vec<Attachment> = vec![
         ("config/host.toml".into(), "application/toml".into(), cfg_text.as_bytes().to_vec()),
@@ -865,7 +966,7 @@ fn start_log(path: &std::path::Path, cfg: &RuntimeConfig, cfg_text: &str, simula
     if let Some(p) = &cfg.files.lio {
         attachments.push(("config/lio.toml".into(), "application/toml".into(), read(p)?));
     }
-    if simulated {
+    if simulated && sensors_from.is_none() {
         attachments.push(("config/sensors.toml".into(), "application/toml".into(), read(&cfg.sim.sensors)?));
         attachments.push(("config/world.toml".into(), "application/toml".into(), read(&cfg.sim.world)?));
     }
@@ -881,11 +982,14 @@ fn start_log(path: &std::path::Path, cfg: &RuntimeConfig, cfg_text: &str, simula
         ("t_head_camera".to_string(), iso(&model.t_head_camera())),
         ("format".to_string(), "x y z qx qy qz qw (T_a_b maps b into a)".to_string()),
     ]);
-    let run = BTreeMap::from([
+    let mut run = BTreeMap::from([
         ("source".to_string(), if simulated { "sim" } else { "robot" }.to_string()),
         ("config_json".to_string(), serde_json::to_string(cfg)?),
         ("version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
     ]);
+    if let Some(p) = sensors_from {
+        run.insert("sensors_from".to_string(), p.display().to_string());
+    }
     let metadata = BTreeMap::from([("calibration".to_string(), calibration), ("run".to_string(), run)]);
     Logger::start(
         path,

@@ -38,6 +38,9 @@ pub fn topics() -> Vec<(&'static str, &'static str, String, Qos)> {
         t::<std_msgs::String>("/runtime/timing", Qos::Reliable),
         t::<std_msgs::String>("/runtime/events", Qos::Reliable),
         t::<rosgraph_msgs::Clock>("/clock", Qos::Reliable),
+        t::<sensor_msgs::Image>("/camera/image_raw", Qos::SensorData),
+        t::<sensor_msgs::CameraInfo>("/camera/camera_info", Qos::SensorData),
+        t::<geometry_msgs::PoseStamped>("/gs/camera_pose", Qos::Reliable),
     ]
 }
 
@@ -161,6 +164,9 @@ fn add_topic(w: &mut McapWriter<File>, name: &'static str, qos: Qos) -> Result<u
         "/gait/zmp" | "/gait/com" => w.add_topic::<geometry_msgs::PointStamped>(name, qos)?.channel_id(),
         "/cmd_walk" => w.add_topic::<geometry_msgs::Twist>(name, qos)?.channel_id(),
         "/clock" => w.add_topic::<rosgraph_msgs::Clock>(name, qos)?.channel_id(),
+        "/camera/image_raw" => w.add_topic::<sensor_msgs::Image>(name, qos)?.channel_id(),
+        "/camera/camera_info" => w.add_topic::<sensor_msgs::CameraInfo>(name, qos)?.channel_id(),
+        "/gs/camera_pose" => w.add_topic::<geometry_msgs::PoseStamped>(name, qos)?.channel_id(),
         _ => w.add_topic::<std_msgs::String>(name, qos)?.channel_id(),
     };
     Ok(id)

@@ -5,6 +5,7 @@
 pub mod clock;
 pub mod config;
 pub mod control;
+pub mod gaussian;
 pub mod log;
 pub mod odometry;
 pub mod safety;

@@ -43,6 +43,11 @@ impl Odometry {
         Ok(Odometry { lio, frames: 0, skipped: 0, poses: 0 })
     }
 
+    /// World-frame points of the local map within `radius` of `center` (the Gaussian map's `D_real`).
+    pub fn map_points_near(&self, center: &nalgebra::Point3<f64>, radius: f64) -> Vec<nalgebra::Point3<f32>> {
+        self.lio.map_points_near(center, radius)
+    }
+
     pub fn push_imu(&mut self, s: &ImuSample) {
         self.lio.push_imu(s);
     }

@@ -5,14 +5,25 @@
 //! output waits until the pose is known two control ticks past it, and outputs leave in stamp order (an IMU sample
 //! before a LiDAR frame ending at the same time) — whatever the thread timing, the sequence is the same, so the
 //! odometry fed from it, and its replay from the log, are deterministic.
+//!
+//! Or the recorded sensors of an MCAP file ([`BagSensors`]: a `humanoid sim record` dataset, a previous run's log,
+//! a recording of the real robot) played against the run's clock: the stamps are shifted onto the run's time line
+//! and each message leaves when the loop's clock passes it. Both feeds sit behind [`SensorFeed`].
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
-use hil_sim::sensors::{Imu, Mid70, MotionSource, Scene, SensorsConfig, World};
-use kinematics::{JointVector, RobotModel};
-use msgs::{ImuSample, LidarFrame, Stamp, frames};
+use anyhow::{Context, Result, bail};
+use hil_sim::sensors::{HeadCamera, Imu, Mid70, MotionSource, Scene, SensorsConfig, World};
+use kinematics::{Joint, JointVector, RobotModel};
+use msgs::ros::sensor_msgs;
+use msgs::{
+    CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, McapReader, McapSummary, Stamp,
+    frames,
+};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 /// Where the robot is at one control tick.
@@ -30,6 +41,27 @@ pub struct PoseSample {
 pub enum SensorEvent {
     Imu(ImuSample),
     Lidar(Arc<LidarFrame>),
+    Camera(Arc<CameraShot>),
+}
+
+/// One head-camera image with what is needed to place it: the intrinsics and the head joints at its stamp (the
+/// head-compensated extrinsic is `T_base_head(pan, tilt) · T_head_camera`).
+#[derive(Debug, Clone)]
+pub struct CameraShot {
+    pub image: Image,
+    pub intrinsics: CameraIntrinsics,
+    pub head_pan: f64,
+    pub head_tilt: f64,
+}
+
+/// A source of sensor data driven by the loop's ticks.
+pub trait SensorFeed: Send {
+    /// Adds the robot's state at one tick and emits every output that is now due, in stamp order.
+    fn push(&mut self, s: PoseSample, out: &mut dyn FnMut(SensorEvent));
+    /// What the feed has to report at the end (e.g. messages it could not use); `None`: nothing.
+    fn report(&self) -> Option<String> {
+        None
+    }
 }
 
 /// The pose history as a smooth function of time: Catmull-Rom through the samples' positions, slerp of attitude.
@@ -91,6 +123,9 @@ pub struct SensorSim {
     cfg: SensorsConfig,
     imu: Imu,
     lidar: Option<Mid70>,
+    camera: Option<HeadCamera>,
+    model: RobotModel,
+    next_camera: u64,
     world: World,
     scene: Scene,
     seed: u64,
@@ -113,6 +148,7 @@ impl SensorSim {
         model: &RobotModel,
         seed: u64,
         lidar: bool,
+        camera: bool,
         dt: f64,
     ) -> Result<SensorSim> {
         let cfg = SensorsConfig::load(sensors).with_context(|| format!("sensors {}", sensors.display()))?;
@@ -121,11 +157,15 @@ impl SensorSim {
         let imu = Imu::new(&cfg.imu, seed);
         let imu_sigma = imu.sample_sigma();
         let lidar = if lidar { Some(Mid70::new(&cfg.lidar)?) } else { None };
+        let camera = if camera { Some(HeadCamera::new(&cfg.camera, &cfg.depth)?) } else { None };
         Ok(SensorSim {
             motion: SampledMotion { start: Stamp::ZERO, samples: VecDeque::new() },
             cfg,
             imu,
             lidar,
+            camera,
+            model: model.clone(),
+            next_camera: 0,
             world,
             scene,
             seed,
@@ -170,8 +210,39 @@ impl SensorSim {
         (k as f64 * 1e9 / self.cfg.lidar.frame_rate_hz).round() as i64
     }
 
+    fn camera_ns(&self, k: u64) -> i64 {
+        (k as f64 * 1e9 / self.cfg.camera.rate_hz).round() as i64
+    }
+
+    /// Renders camera image `k` from the head's pose at its stamp.
+    fn shoot(&self, camera: &HeadCamera, k: u64) -> CameraShot {
+        let ns = self.camera_ns(k);
+        let t = ns as f64 * 1e-9;
+        let q = self.motion.joints(t);
+        let (pan, tilt) = (q[Joint::HeadPan], q[Joint::HeadTilt]);
+        let t_wc = self.motion.t_world_base(t) * self.model.t_base_camera(pan, tilt);
+        let f = camera.render(&self.scene, &self.world, &t_wc, k, self.seed, false);
+        let (w, h) = (self.cfg.camera.width, self.cfg.camera.height);
+        let stamp = self.motion.start.add_nanos(ns);
+        CameraShot {
+            image: Image {
+                stamp,
+                frame_id: frames::CAMERA.into(),
+                width: w,
+                height: h,
+                encoding: ImageEncoding::Rgb8,
+                data: f.rgb,
+            },
+            intrinsics: *camera.intrinsics(),
+            head_pan: pan,
+            head_tilt: tilt,
+        }
+    }
+}
+
+impl SensorFeed for SensorSim {
     /// Adds the pose at one tick and emits every output that is now fully known, in stamp order.
-    pub fn push(&mut self, s: PoseSample, out: &mut impl FnMut(SensorEvent)) {
+    fn push(&mut self, s: PoseSample, out: &mut dyn FnMut(SensorEvent)) {
         if self.motion.samples.is_empty() {
             self.motion.start = s.stamp;
         }
@@ -183,56 +254,372 @@ impl SensorSim {
         }
         let known = t - self.lag;
         self.ext.extend(s.imu);
+        let start = self.motion.start;
+        let secs = |st: Stamp| st.secs_since(start);
         loop {
+            // The next output of each stream [ns since the start]; the earliest leaves first (IMU, camera, LiDAR on
+            // a tie: an IMU sample at a frame's end belongs to it).
             let lidar_end = self.lidar.as_ref().map(|_| self.lidar_ns(self.next_lidar + 1));
+            let camera_t = self.camera.as_ref().map(|_| self.camera_ns(self.next_camera));
+            let others = [camera_t, lidar_end].into_iter().flatten().min();
             if self.external_imu {
-                match (self.ext.front(), lidar_end) {
-                    (Some(i), e) if e.is_none_or(|e| i.stamp.secs_since(self.motion.start) <= e as f64 * 1e-9) => {
+                match self.ext.front() {
+                    Some(i) if others.is_none_or(|e| secs(i.stamp) <= e as f64 * 1e-9) => {
                         if let Some(i) = self.ext.pop_front() {
                             out(SensorEvent::Imu(i));
                         }
                         continue;
                     }
-                    (_, None) => return,
+                    _ if others.is_none() => return,
                     _ => {}
                 }
             }
-            let ti = self.imu_ns(self.next_imu);
-            let imu_first = !self.external_imu && lidar_end.is_none_or(|e| ti <= e);
-            if imu_first {
-                if ti as f64 * 1e-9 > known {
-                    return;
+            let imu_t = (!self.external_imu).then(|| self.imu_ns(self.next_imu));
+            let Some((next, kind)) =
+                [(imu_t, 0u8), (camera_t, 1), (lidar_end, 2)].into_iter().filter_map(|(t, k)| t.map(|t| (t, k))).min()
+            else {
+                return;
+            };
+            if next as f64 * 1e-9 > known {
+                return;
+            }
+            match kind {
+                0 => {
+                    let (gyro, accel) = self.imu.sample(&self.motion, &self.t_base_imu, next as f64 * 1e-9);
+                    let sample = ImuSample {
+                        stamp: start.add_nanos(next).add_secs(self.cfg.imu.time_offset_s),
+                        frame_id: frames::IMU.into(),
+                        angular_velocity: gyro,
+                        linear_acceleration: accel,
+                        orientation: None,
+                        gyro_variance: self.imu_sigma.0 * self.imu_sigma.0,
+                        accel_variance: self.imu_sigma.1 * self.imu_sigma.1,
+                    };
+                    self.next_imu += 1;
+                    out(SensorEvent::Imu(sample));
                 }
-                let (gyro, accel) = self.imu.sample(&self.motion, &self.t_base_imu, ti as f64 * 1e-9);
-                let sample = ImuSample {
-                    stamp: self.motion.start.add_nanos(ti).add_secs(self.cfg.imu.time_offset_s),
-                    frame_id: frames::IMU.into(),
-                    angular_velocity: gyro,
-                    linear_acceleration: accel,
-                    orientation: None,
-                    gyro_variance: self.imu_sigma.0 * self.imu_sigma.0,
-                    accel_variance: self.imu_sigma.1 * self.imu_sigma.1,
-                };
-                self.next_imu += 1;
-                out(SensorEvent::Imu(sample));
-            } else {
-                let end = lidar_end.unwrap_or(0);
-                if end as f64 * 1e-9 > known {
-                    return;
+                1 => {
+                    let Some(camera) = &self.camera else { return };
+                    let shot = self.shoot(camera, self.next_camera);
+                    self.next_camera += 1;
+                    out(SensorEvent::Camera(Arc::new(shot)));
                 }
-                let Some(lidar) = &self.lidar else { return };
-                let frame = lidar.scan(
-                    self.next_lidar,
-                    self.motion.start,
-                    &self.scene,
-                    &self.world,
-                    &self.motion,
-                    &self.t_base_lidar,
-                    self.seed,
-                );
-                self.next_lidar += 1;
-                out(SensorEvent::Lidar(Arc::new(frame)));
+                _ => {
+                    let Some(lidar) = &self.lidar else { return };
+                    let frame = lidar.scan(
+                        self.next_lidar,
+                        start,
+                        &self.scene,
+                        &self.world,
+                        &self.motion,
+                        &self.t_base_lidar,
+                        self.seed,
+                    );
+                    self.next_lidar += 1;
+                    out(SensorEvent::Lidar(Arc::new(frame)));
+                }
             }
         }
+    }
+}
+
+/// The LiDAR topics a recording may carry full frames on, in order of preference: the runtime's log (Livox driver
+/// name; its `/lidar/points` is downsampled), then `humanoid sim record`'s datasets.
+pub const LIDAR_TOPICS: [&str; 2] = ["/livox/lidar", "/lidar/points"];
+pub const IMU_TOPIC: &str = "/imu/data";
+pub const IMAGE_TOPIC: &str = "/camera/image_raw";
+pub const CAMERA_INFO_TOPIC: &str = "/camera/camera_info";
+
+/// The topic of a recording's full LiDAR frames ([`LIDAR_TOPICS`]), `None` when it has none.
+pub fn full_lidar_topic(summary: &McapSummary) -> Option<&'static str> {
+    LIDAR_TOPICS.into_iter().find(|t| summary.topic(t).is_some_and(|t| t.message_count > 0))
+}
+
+/// Recorded IMU samples and LiDAR frames played against the run's clock.
+pub struct BagSensors {
+    path: PathBuf,
+    reader: Option<McapReader<BufReader<File>>>,
+    lidar_topic: &'static str,
+    /// Run time = recording time + offset; fixed at the first tick.
+    offset_ns: Option<i64>,
+    /// Recording time of the first message used (`start_s` into the recording).
+    from: Stamp,
+    /// How far ahead of the clock the file is read, so messages slightly out of file order still leave in order.
+    read_ahead_ns: i64,
+    /// Decoded messages not yet due, by (run time, IMU before camera before LiDAR, file order).
+    pending: BTreeMap<(i64, u8, u64), SensorEvent>,
+    /// The run time of the last message read from the file.
+    read_to_ns: i64,
+    seq: u64,
+    /// Play the camera too (its images need the intrinsics of `/camera/camera_info` and the head of `/joint_states`).
+    camera: bool,
+    intrinsics: Option<CameraIntrinsics>,
+    /// An image read before the first camera_info (a recorder may write the info after its image).
+    orphan: Option<Image>,
+    head: (f64, f64),
+    pub imu: u64,
+    pub lidar: u64,
+    pub images: u64,
+    pub bad: u64,
+    first_bad: Option<String>,
+    ended_early: Option<String>,
+}
+
+impl BagSensors {
+    /// Opens `path` and checks, before anything moves, that it holds IMU samples and full LiDAR frames; the replay
+    /// starts `start_s` seconds into the recording.
+    pub fn open(path: &Path, start_s: f64, camera: bool) -> Result<BagSensors> {
+        if !(start_s.is_finite() && start_s >= 0.0) {
+            bail!("--sensors-start {start_s}: must be ≥ 0 seconds");
+        }
+        let summary = McapSummary::read(path)
+            .with_context(|| format!("--sensors-from {}: not a readable MCAP recording", path.display()))?;
+        let count = |t: &str| summary.topic(t).map_or(0, |t| t.message_count);
+        let topics = || summary.topics.iter().map(|t| t.topic.as_str()).collect::<Vec<_>>().join(", ");
+        let Some(lidar_topic) = full_lidar_topic(&summary) else {
+            bail!(
+                "--sensors-from {}: no LiDAR frames on {} (topics: {})",
+                path.display(),
+                LIDAR_TOPICS.join(" or "),
+                topics()
+            );
+        };
+        if count(IMU_TOPIC) == 0 {
+            bail!("--sensors-from {}: no IMU samples on {IMU_TOPIC} (topics: {})", path.display(), topics());
+        }
+        for (t, want) in [(lidar_topic, "sensor_msgs/msg/PointCloud2"), (IMU_TOPIC, "sensor_msgs/msg/Imu")] {
+            let found = summary.topic(t).map(|x| x.schema_name.as_str()).unwrap_or_default();
+            if found != want {
+                bail!("--sensors-from {}: {t} is {found:?}, expected {want}", path.display());
+            }
+        }
+        if camera && (count(IMAGE_TOPIC) == 0 || count(CAMERA_INFO_TOPIC) == 0) {
+            bail!(
+                "--sensors-from {}: the camera is asked for (gs.enabled) but there is no {IMAGE_TOPIC} with \
+                 {CAMERA_INFO_TOPIC} (topics: {})",
+                path.display(),
+                topics()
+            );
+        }
+        let span = summary.end.secs_since(summary.start);
+        if start_s >= span {
+            bail!("--sensors-start {start_s}: the recording {} is only {span:.1} s long", path.display());
+        }
+        let reader = McapReader::open(path).with_context(|| format!("--sensors-from {}", path.display()))?;
+        Ok(BagSensors {
+            path: path.to_path_buf(),
+            reader: Some(reader),
+            lidar_topic,
+            offset_ns: None,
+            from: summary.start.add_secs(start_s),
+            read_ahead_ns: 500_000_000,
+            pending: BTreeMap::new(),
+            read_to_ns: i64::MIN,
+            seq: 0,
+            camera,
+            intrinsics: None,
+            orphan: None,
+            head: (0.0, 0.0),
+            imu: 0,
+            lidar: 0,
+            images: 0,
+            bad: 0,
+            first_bad: None,
+            ended_early: None,
+        })
+    }
+
+    /// The topic the LiDAR frames are read from.
+    pub fn lidar_topic(&self) -> &'static str {
+        self.lidar_topic
+    }
+
+    fn bad_message(&mut self, what: String) {
+        self.bad += 1;
+        if self.bad <= 3 {
+            tracing::warn!("{}: skipped: {what}", self.path.display());
+        }
+        self.first_bad.get_or_insert(what);
+    }
+
+    /// Reads the file until its messages are `until` (run time) or later.
+    fn read_until(&mut self, until: i64, offset: i64) {
+        while self.read_to_ns <= until {
+            let Some(reader) = self.reader.as_mut() else { return };
+            let m = match reader.next() {
+                None => {
+                    self.reader = None;
+                    tracing::info!("{}: the recording's sensors end here", self.path.display());
+                    return;
+                }
+                Some(Err(e)) => {
+                    // A cut-off recording (a killed run's .part): everything before the cut has been read.
+                    tracing::warn!("{}: the recording ends early: {e}", self.path.display());
+                    self.ended_early = Some(e.to_string());
+                    self.reader = None;
+                    return;
+                }
+                Some(Ok(m)) => m,
+            };
+            if m.log_time >= self.from {
+                self.read_to_ns = self.read_to_ns.max(m.log_time.nanos() + offset);
+            }
+            let event = if m.topic == IMU_TOPIC {
+                match m.decode::<sensor_msgs::Imu>() {
+                    Ok(r) => {
+                        let mut s = ImuSample::from_ros(&r);
+                        s.stamp = s.stamp.add_nanos(offset);
+                        if !(s.angular_velocity.iter().chain(s.linear_acceleration.iter())).all(|v| v.is_finite()) {
+                            self.bad_message(format!("{IMU_TOPIC} #{}: non-finite reading", m.sequence));
+                            continue;
+                        }
+                        Some((s.stamp.nanos(), 0u8, SensorEvent::Imu(s)))
+                    }
+                    Err(e) => {
+                        self.bad_message(format!("{IMU_TOPIC} #{}: {e}", m.sequence));
+                        None
+                    }
+                }
+            } else if m.topic == self.lidar_topic {
+                match m
+                    .decode::<sensor_msgs::PointCloud2>()
+                    .map_err(|e| e.to_string())
+                    .and_then(|c| LidarFrame::from_pointcloud2(&c).map_err(|e| e.to_string()))
+                {
+                    Ok(mut f) => {
+                        f.stamp = f.stamp.add_nanos(offset);
+                        let end = f.time_span().map_or(f.stamp, |s| s.1);
+                        Some((end.nanos(), 2u8, SensorEvent::Lidar(Arc::new(f))))
+                    }
+                    Err(e) => {
+                        self.bad_message(format!("{} #{}: {e}", self.lidar_topic, m.sequence));
+                        None
+                    }
+                }
+            } else if self.camera && m.topic == CAMERA_INFO_TOPIC {
+                match m
+                    .decode::<sensor_msgs::CameraInfo>()
+                    .map_err(|e| e.to_string())
+                    .and_then(|c| CameraIntrinsics::from_camera_info(&c).map_err(|e| e.to_string()))
+                {
+                    Ok(k) => self.intrinsics = Some(k),
+                    Err(e) => self.bad_message(format!("{CAMERA_INFO_TOPIC} #{}: {e}", m.sequence)),
+                }
+                self.orphan.take().and_then(|image| self.place(image, m.sequence))
+            } else if self.camera && m.topic == "/joint_states" {
+                // The recorded head: where the camera looked (the run's own head is not the recording's).
+                if let Ok(js) = m
+                    .decode::<sensor_msgs::JointState>()
+                    .map_err(|e| e.to_string())
+                    .and_then(|j| JointStateSample::from_ros(&j).map_err(|e| e.to_string()))
+                    && let (Some(p), Some(t)) =
+                        (js.position_of(Joint::HeadPan.name()), js.position_of(Joint::HeadTilt.name()))
+                {
+                    self.head = (p, t);
+                }
+                None
+            } else if self.camera && m.topic == IMAGE_TOPIC {
+                let shot = m
+                    .decode::<sensor_msgs::Image>()
+                    .map_err(|e| e.to_string())
+                    .and_then(|i| Image::from_ros(&i).map_err(|e| e.to_string()));
+                match shot {
+                    Ok(mut image) => {
+                        image.stamp = image.stamp.add_nanos(offset);
+                        if self.intrinsics.is_none() {
+                            // Placed when the first camera_info comes.
+                            self.orphan = Some(image);
+                            None
+                        } else {
+                            self.place(image, m.sequence)
+                        }
+                    }
+                    Err(e) => {
+                        self.bad_message(format!("{IMAGE_TOPIC} #{}: {e}", m.sequence));
+                        None
+                    }
+                }
+            } else {
+                None
+            };
+            if let Some((t, kind, e)) = event {
+                // Before the start point: not played (the odometry initialises on what follows).
+                if t - offset < self.from.nanos() {
+                    continue;
+                }
+                self.seq += 1;
+                self.pending.insert((t, kind, self.seq), e);
+            }
+        }
+    }
+}
+
+impl BagSensors {
+    /// An image (already on the run's time line) with the intrinsics and the head joints known now.
+    fn place(&mut self, image: Image, sequence: u32) -> Option<(i64, u8, SensorEvent)> {
+        let k = self.intrinsics?;
+        if image.width != k.width || image.height != k.height {
+            let why = format!(
+                "{IMAGE_TOPIC} #{sequence}: {}×{} but the camera_info says {}×{}",
+                image.width, image.height, k.width, k.height
+            );
+            self.bad_message(why);
+            return None;
+        }
+        let t = image.stamp.nanos();
+        let shot = CameraShot { image, intrinsics: k, head_pan: self.head.0, head_tilt: self.head.1 };
+        Some((t, 1u8, SensorEvent::Camera(Arc::new(shot))))
+    }
+}
+
+impl SensorFeed for BagSensors {
+    fn push(&mut self, s: PoseSample, out: &mut dyn FnMut(SensorEvent)) {
+        let offset = *self.offset_ns.get_or_insert(s.stamp.nanos() - self.from.nanos());
+        let now = s.stamp.nanos();
+        self.read_until(now + self.read_ahead_ns, offset);
+        while let Some(entry) = self.pending.first_entry() {
+            if entry.key().0 > now {
+                break;
+            }
+            match entry.remove() {
+                e @ SensorEvent::Imu(_) => {
+                    self.imu += 1;
+                    out(e);
+                }
+                e @ SensorEvent::Lidar(_) => {
+                    self.lidar += 1;
+                    out(e);
+                }
+                e @ SensorEvent::Camera(_) => {
+                    self.images += 1;
+                    out(e);
+                }
+            }
+        }
+    }
+
+    fn report(&self) -> Option<String> {
+        let mut r = format!(
+            "replayed {} IMU samples, {} LiDAR frames ({}) and {} images from {}",
+            self.imu,
+            self.lidar,
+            self.lidar_topic,
+            self.images,
+            self.path.display()
+        );
+        if self.bad > 0 {
+            r.push_str(&format!(
+                "; skipped {} unusable messages (first: {})",
+                self.bad,
+                self.first_bad.as_deref().unwrap_or("")
+            ));
+        }
+        if let Some(e) = &self.ended_early {
+            r.push_str(&format!("; the recording ends early: {e}"));
+        }
+        if self.reader.is_none() && self.pending.is_empty() {
+            r.push_str("; played to its end");
+        }
+        Some(r)
     }
 }

@@ -1,0 +1,231 @@
+//! The Gaussian map (`slam::gs`) on its own thread. The odometry thread places each camera image: the odometry pose
+//! interpolated to the image's stamp, times the head-compensated extrinsic `T_base_head(pan, tilt) · T_head_camera`
+//! (the head joints at the image), and `D_real` rendered from the odometry's local map around the camera. This
+//! thread tracks the image against the map from that prior (paper §3.4) and then maps it (§3.5–3.6), publishing the
+//! tracked camera pose on `/gs/camera_pose`.
+//!
+//! In simulation the odometry waits for the map thread (nothing is dropped; runs are repeatable); on the robot a busy
+//! map thread drops images and counts them, the odometry never waits.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::thread::JoinHandle;
+
+use anyhow::{Context, Result};
+use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
+use kinematics::RobotModel;
+use msgs::convert::{header, pose_to_ros};
+use msgs::ros::geometry_msgs as gm;
+use msgs::{Stamp, Trajectory};
+use nalgebra::{Isometry3, Point3};
+use slam::gs::{Frame, GsConfig, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
+
+use super::sensors::CameraShot;
+
+/// What the map thread reports at the end.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GsSummary {
+    /// Images tracked and mapped.
+    pub frames: u64,
+    /// Images the map thread was too busy for (robot only), or that came before the odometry's first pose.
+    pub dropped: u64,
+    pub unplaced: u64,
+    pub gaussians: usize,
+    pub ms_tracking_mean: f64,
+    pub ms_mapping_mean: f64,
+    /// How far tracking moved the camera from the odometry's prior, on average [m] and [deg].
+    pub correction_m_mean: f64,
+    pub correction_deg_mean: f64,
+    pub map: Option<String>,
+}
+
+/// One placed image for the map thread.
+struct Job {
+    frame: Frame,
+    prior_t_odom_camera: Isometry3<f64>,
+}
+
+/// The odometry thread's half: places images and hands them over.
+pub struct GsPlacer {
+    model: RobotModel,
+    cfg: GsConfig,
+    scale: f64,
+    every: u64,
+    seen: u64,
+    pending: VecDeque<Arc<CameraShot>>,
+    poses: Trajectory,
+    tx: Sender<Job>,
+    blocking: bool,
+    dropped: Arc<AtomicU64>,
+    unplaced: u64,
+}
+
+/// The map thread's handle.
+pub struct GsThread {
+    handle: JoinHandle<Result<GsSummary>>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl GsThread {
+    /// Waits for the map thread (after its placer is dropped) and returns its summary.
+    pub fn finish(self, unplaced: u64) -> Result<GsSummary> {
+        let mut s = self.handle.join().map_err(|_| anyhow::anyhow!("the Gaussian map thread panicked"))??;
+        s.dropped = self.dropped.load(Ordering::Relaxed);
+        s.unplaced = unplaced;
+        Ok(s)
+    }
+}
+
+/// Starts the map thread; `publish` gets each tracked camera pose (in `odom`).
+pub fn start(
+    model: &RobotModel,
+    cfg_path: Option<&std::path::Path>,
+    scale: f64,
+    every: u32,
+    map_out: Option<PathBuf>,
+    blocking: bool,
+    publish: impl FnMut(Stamp, gm::PoseStamped) + Send + 'static,
+) -> Result<(GsPlacer, GsThread)> {
+    let cfg = match cfg_path {
+        Some(p) => GsConfig::load(p).with_context(|| format!("Gaussian map config {}", p.display()))?,
+        None => GsConfig::default(),
+    };
+    let (tx, rx) = bounded::<Job>(1);
+    let dropped = Arc::new(AtomicU64::new(0));
+    let thread_cfg = cfg.clone();
+    let handle = std::thread::Builder::new()
+        .name("gaussian-map".into())
+        .spawn(move || map_thread(thread_cfg, rx, map_out, publish))
+        .context("starting the Gaussian map thread")?;
+    let placer = GsPlacer {
+        model: model.clone(),
+        cfg,
+        scale,
+        every: every.max(1) as u64,
+        seen: 0,
+        pending: VecDeque::new(),
+        poses: Trajectory::new("odom", "base"),
+        tx,
+        blocking,
+        dropped: dropped.clone(),
+        unplaced: 0,
+    };
+    Ok((placer, GsThread { handle, dropped }))
+}
+
+impl GsPlacer {
+    /// An image from the sensors: kept until the odometry has a pose after it.
+    pub fn on_camera(&mut self, shot: Arc<CameraShot>) {
+        self.seen += 1;
+        if (self.seen - 1).is_multiple_of(self.every) {
+            self.pending.push_back(shot);
+        }
+    }
+
+    /// A new odometry pose: every image up to it can now be placed. `map_points_near` is the odometry's local map.
+    pub fn on_pose(
+        &mut self,
+        stamp: Stamp,
+        t_odom_base: &Isometry3<f64>,
+        map_points_near: impl Fn(&Point3<f64>, f64) -> Vec<Point3<f32>>,
+    ) {
+        self.poses.push(stamp, *t_odom_base);
+        while let Some(shot) = self.pending.front().cloned() {
+            if shot.image.stamp > stamp {
+                break;
+            }
+            self.pending.pop_front();
+            let Some(t_ob) = self.poses.at(shot.image.stamp) else {
+                // Before the odometry's first pose (it initialises on a still period): nothing to place it by.
+                self.unplaced += 1;
+                continue;
+            };
+            let t_oc = t_ob * self.model.t_base_camera(shot.head_pan, shot.head_tilt);
+            let camera = PinholeCamera::from_intrinsics(&shot.intrinsics, self.scale);
+            let points = map_points_near(&Point3::from(t_oc.translation.vector), self.cfg.depth_radius_m);
+            let depth = project_depth(&points, &t_oc.inverse(), &camera, self.cfg.depth_splat_px);
+            let rgb = match rectify_rgb(&shot.image, &shot.intrinsics, &camera) {
+                Ok(rgb) => rgb,
+                Err(e) => {
+                    tracing::warn!("camera image at {}: {e}", shot.image.stamp);
+                    self.unplaced += 1;
+                    continue;
+                }
+            };
+            let job = Job {
+                frame: Frame { stamp_ns: shot.image.stamp.nanos(), rgb, depth, camera },
+                prior_t_odom_camera: t_oc,
+            };
+            if self.blocking {
+                let _ = self.tx.send(job);
+            } else if let Err(TrySendError::Full(_)) = self.tx.try_send(job) {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        // Poses older than any image still to come are not needed (images arrive in stamp order).
+        if self.poses.len() > 64 {
+            let mut recent = Trajectory::new("odom", "base");
+            for (t, p) in &self.poses.samples()[self.poses.len() - 8..] {
+                recent.push(*t, *p);
+            }
+            self.poses = recent;
+        }
+    }
+
+    pub fn unplaced(&self) -> u64 {
+        self.unplaced
+    }
+}
+
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
+}
+
+fn map_thread(
+    cfg: GsConfig,
+    rx: Receiver<Job>,
+    map_out: Option<PathBuf>,
+    mut publish: impl FnMut(Stamp, gm::PoseStamped),
+) -> Result<GsSummary> {
+    // No held-out frames in a live run: every image is mapped.
+    let opts = PipelineOptions { holdout_every: 0, ..PipelineOptions::default() };
+    let mut slam: Option<GsSlam> = None;
+    let (mut track_ms, mut map_ms, mut corr_m, mut corr_deg) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut frames = 0u64;
+    for job in rx.iter() {
+        let s = slam.get_or_insert_with(|| GsSlam::new(cfg.clone(), opts.clone(), Renderer::new(job.frame.camera)));
+        let rep = s.process(&job.frame, &job.prior_t_odom_camera);
+        frames += 1;
+        if let Some(t) = &rep.track {
+            track_ms.push(t.ms);
+            let d = job.prior_t_odom_camera.inverse() * rep.t_world_camera;
+            corr_m.push(d.translation.vector.norm());
+            corr_deg.push(d.rotation.angle().to_degrees());
+        }
+        map_ms.push(rep.ms_mapping);
+        let stamp = Stamp(rep.stamp_ns);
+        publish(stamp, gm::PoseStamped { header: header(stamp, "odom"), pose: pose_to_ros(&rep.t_world_camera) });
+    }
+    let gaussians = slam.as_ref().map_or(0, |s| s.mapper.gaussians.len());
+    let map = match (&map_out, &slam) {
+        (Some(path), Some(s)) => {
+            slam::gs::ply::write_ply(&s.mapper.gaussians, path)
+                .with_context(|| format!("writing the Gaussian map {}", path.display()))?;
+            Some(path.display().to_string())
+        }
+        _ => None,
+    };
+    Ok(GsSummary {
+        frames,
+        dropped: 0,
+        unplaced: 0,
+        gaussians,
+        ms_tracking_mean: mean(&track_ms),
+        ms_mapping_mean: mean(&map_ms),
+        correction_m_mean: mean(&corr_m),
+        correction_deg_mean: mean(&corr_deg),
+        map,
+    })
+}
