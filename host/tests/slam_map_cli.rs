@@ -94,3 +94,54 @@ fn map_writes_ply_heldout_pngs_and_json() {
     assert_eq!(body, n * 17 * 4);
     assert!(out.join("summary.json").exists());
 }
+
+/// The default prior: `slam::lio` run over the same recording (IMU initialisation on the still start, then the
+/// walk), each image placed by the odometry through the head chain. The tracked camera must stay close to the truth
+/// (the summary compares both the prior and the tracked pose with `/ground_truth/odom`).
+#[test]
+fn map_places_images_by_the_odometry() {
+    let root = humanoid_tests::workspace_root();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let world = World::load(&root.join("config/worlds/lab.toml")).expect("world");
+    let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot");
+    let mut cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors");
+    // 160×120 at 3 Hz: enough images for the map after the odometry's still start, cheap to map.
+    cfg.camera.width = 160;
+    cfg.camera.height = 120;
+    cfg.camera.fx /= 4.0;
+    cfg.camera.fy /= 4.0;
+    cfg.camera.cx = (cfg.camera.cx + 0.5) / 4.0 - 0.5;
+    cfg.camera.cy = (cfg.camera.cy + 0.5) / 4.0 - 0.5;
+    cfg.camera.rate_hz = 3.0;
+    cfg.motion.still_s = 1.5;
+    cfg.motion.ramp_s = 0.5;
+    let motion = ScriptedMotion::new(&cfg.motion, &world, &model, 4).expect("motion");
+    let opts =
+        RecordOptions { duration_s: 4.0, seed: 4, depth: false, world_label: "lab".into(), motion_label: "s".into() };
+    let bag = dir.path().join("run.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&bag).expect("create"));
+    record(&world, &cfg, &model, &motion, &opts, file, &mut |_| {}).expect("records");
+    let out = dir.path().join("out");
+    let res = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .current_dir(&root)
+        .args(["slam", "map", "--json", "--holdout-every", "4", "--scale", "1", "--bag"])
+        .arg(&bag)
+        .arg("--out-dir")
+        .arg(&out)
+        .output()
+        .expect("runs");
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&res.stdout).expect("one JSON object");
+    println!("{j}");
+    assert_eq!(j["prior"], "odometry", "{j}");
+    assert!(j["frames"].as_u64().is_some_and(|f| f >= 6), "images after the odometry's initialisation: {j}");
+    assert!(j["ms_odometry_per_frame"].as_f64().is_some_and(|v| v > 0.0), "{j}");
+    let err = &j["pose_error_vs_truth"];
+    for which in ["prior", "tracked"] {
+        let t = err[which]["trans_cm"].as_f64().expect("trans_cm");
+        let r = err[which]["rot_deg"].as_f64().expect("rot_deg");
+        assert!(t < 5.0 && r < 2.0, "{which} camera vs truth: {t:.2} cm {r:.2}°: {j}");
+    }
+    // A sanity floor at this size (the 28 dB at 320×240 is tests/tests/gs_map.rs's business).
+    assert!(j["psnr_db"].as_f64().is_some_and(|p| p > 12.0), "{j}");
+}
