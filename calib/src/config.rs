@@ -124,9 +124,20 @@ pub struct SolverConfig {
     pub lm_iterations: usize,
     /// Huber loss width, pixels.
     pub huber_px: f64,
+    /// The coarse pose search (rotation and translation grid scored on the image's edge-distance map) that feeds
+    /// the multi-start; off = a single start from the initial guess.
     pub rotation_search: bool,
-    /// Half-width of the rotation search box, degrees (a search runs when the initial alignment is poor).
+    /// Half-width of the search box's rotations (about the camera axes), degrees.
     pub rotation_search_deg: f64,
+    /// Half-width of the search box's translations, metres.
+    pub translation_search_m: f64,
+    /// Starts refined through the gates: the initial guess plus the best distinct cells of the pose search.
+    pub starts: usize,
+    /// Two refined starts agree when they end within this rotation (deg) and translation (m) of each other; the
+    /// result is `converged` only when at least `min_agreeing` starts reach it (a lone basin is not trusted).
+    pub agree_deg: f64,
+    pub agree_m: f64,
+    pub min_agreeing: usize,
     pub min_matches: usize,
     /// Edge points hidden from the camera behind nearer LiDAR points (z-buffer on this grid, pixels) are dropped.
     pub occlusion_cell_px: f64,
@@ -135,14 +146,19 @@ pub struct SolverConfig {
 impl Default for SolverConfig {
     fn default() -> Self {
         SolverConfig {
-            k_neighbors: 7,
+            k_neighbors: 14,
             thresholds_px: vec![20.0, 10.0, 5.0, 3.0, 1.5, 0.7],
             max_line_ratio: 0.15,
             max_direction_deg: 25.0,
             lm_iterations: 12,
             huber_px: 1.0,
             rotation_search: true,
-            rotation_search_deg: 4.0,
+            rotation_search_deg: 5.0,
+            translation_search_m: 0.1,
+            starts: 5,
+            agree_deg: 0.05,
+            agree_m: 0.005,
+            min_agreeing: 2,
             min_matches: 30,
             occlusion_cell_px: 8.0,
         }
@@ -173,6 +189,13 @@ pub struct OnlineConfig {
     pub gate_px: f64,
     /// Minimum time between re-estimations, seconds.
     pub cooldown_s: f64,
+    /// Whether an update estimates the translation too (at the fine gates). A knock bends the bracket — degrees
+    /// of rotation, millimetres of shift — and over a short window the shift trades against the rotation (scene
+    /// depths alike), so by default only the rotation is re-estimated and the translation kept from the offline
+    /// calibration.
+    pub translation: bool,
+    /// 1σ prior on the bracket's translation change in one update, metres (with `translation`).
+    pub translation_prior_m: f64,
 }
 
 impl Default for OnlineConfig {
@@ -181,14 +204,73 @@ impl Default for OnlineConfig {
             window_s: 1.0,
             eta0: 1.0,
             damping: 1e-3,
-            max_iterations: 30,
+            max_iterations: 40,
             tolerance: 1e-7,
-            sigma_ref_deg: 0.05,
+            sigma_ref_deg: 0.2,
             impact_accel: 30.0,
             residual_ratio: 1.5,
             trigger_frames: 3,
             gate_px: 6.0,
             cooldown_s: 0.5,
+            translation: false,
+            translation_prior_m: 0.003,
+        }
+    }
+}
+
+/// Which LiDAR features: plane-based (voxel plane pairs + intensity images) or ring-based (one spinning frame).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RingMode {
+    /// Rings when the cloud's elevations cluster into scan lines (one frame of a spinning LiDAR), else planes.
+    Auto,
+    On,
+    Off,
+}
+
+/// Edges along the rings of one spinning-LiDAR frame ([`crate::rings`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RingConfig {
+    pub mode: RingMode,
+    /// Sorted elevations farther apart than this start a new ring, degrees.
+    pub ring_gap_deg: f64,
+    pub min_ring_points: usize,
+    /// A cloud is a ring cloud when at least this many rings hold ≥ 90 % of its points.
+    pub min_rings: usize,
+    /// A depth-discontinuity edge: neighbours on a ring differ in range by more than `depth_jump_m` plus
+    /// `depth_jump_ratio` times the nearer range.
+    pub depth_jump_m: f64,
+    pub depth_jump_ratio: f64,
+    /// An intensity edge: the surface is continuous (range difference below this ratio, + 5 cm) and the mean
+    /// intensity of two returns either side differs by more than `intensity_jump` (file units).
+    pub continuity_ratio: f64,
+    pub intensity_jump: f64,
+    pub min_range_m: f64,
+    pub max_range_m: f64,
+    /// Neighbours for an edge point's direction lie within `neighbour_radius_m + neighbour_radius_ratio · range`.
+    pub neighbour_radius_m: f64,
+    pub neighbour_radius_ratio: f64,
+    /// The neighbours' largest scatter eigenvalue over the second: at least this (they form a line).
+    pub min_linearity: f64,
+}
+
+impl Default for RingConfig {
+    fn default() -> Self {
+        RingConfig {
+            mode: RingMode::Auto,
+            ring_gap_deg: 0.05,
+            min_ring_points: 300,
+            min_rings: 8,
+            depth_jump_m: 0.3,
+            depth_jump_ratio: 0.05,
+            continuity_ratio: 0.03,
+            intensity_jump: 25.0,
+            min_range_m: 2.0,
+            max_range_m: 60.0,
+            neighbour_radius_m: 0.15,
+            neighbour_radius_ratio: 0.015,
+            min_linearity: 4.0,
         }
     }
 }
@@ -199,6 +281,7 @@ impl Default for OnlineConfig {
 pub struct CalibConfig {
     pub geometric: GeometricConfig,
     pub intensity: IntensityConfig,
+    pub rings: RingConfig,
     pub image: ImageConfig,
     pub solver: SolverConfig,
     pub online: OnlineConfig,
@@ -252,6 +335,12 @@ impl CalibConfig {
                 format!("need 0 < low ({}) <= high ({})", i.canny_low, i.canny_high),
             ));
         }
+        let r = &self.rings;
+        pos("rings.ring_gap_deg", r.ring_gap_deg)?;
+        pos("rings.depth_jump_m", r.depth_jump_m)?;
+        pos("rings.intensity_jump", r.intensity_jump)?;
+        pos("rings.max_range_m", r.max_range_m)?;
+        pos("rings.min_linearity", r.min_linearity)?;
         let m = &self.image;
         pos("image.sigma_px", m.sigma_px)?;
         if !(m.canny_low > 0.0 && m.canny_low <= m.canny_high) {
@@ -269,6 +358,12 @@ impl CalibConfig {
         }
         pos("solver.huber_px", s.huber_px)?;
         pos("solver.rotation_search_deg", s.rotation_search_deg)?;
+        pos("solver.translation_search_m", s.translation_search_m)?;
+        pos("solver.agree_deg", s.agree_deg)?;
+        pos("solver.agree_m", s.agree_m)?;
+        if s.starts < 1 {
+            return Err(err("solver.starts", format!("{} must be >= 1", s.starts)));
+        }
         pos("solver.occlusion_cell_px", s.occlusion_cell_px)?;
         let o = &self.online;
         pos("online.window_s", o.window_s)?;
@@ -276,6 +371,7 @@ impl CalibConfig {
         pos("online.sigma_ref_deg", o.sigma_ref_deg)?;
         pos("online.impact_accel", o.impact_accel)?;
         pos("online.gate_px", o.gate_px)?;
+        pos("online.translation_prior_m", o.translation_prior_m)?;
         if o.residual_ratio.is_nan() || o.residual_ratio <= 1.0 {
             return Err(err("online.residual_ratio", format!("{} must be > 1", o.residual_ratio)));
         }
@@ -297,5 +393,11 @@ mod tests {
         let e = CalibConfig::from_toml_str("[geometric]\nvoxel_m = -1.0\n", Path::new("c.toml")).unwrap_err();
         assert!(e.to_string().contains("geometric.voxel_m") && e.to_string().contains("-1"), "{e}");
         assert_eq!(CalibConfig::from_toml_str("", Path::new("c.toml")).unwrap(), CalibConfig::default());
+    }
+
+    #[test]
+    fn the_shipped_config_is_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/calib.toml");
+        assert_eq!(CalibConfig::load(&path).unwrap(), CalibConfig::default());
     }
 }

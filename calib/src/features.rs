@@ -22,7 +22,7 @@ use rayon::prelude::*;
 
 use crate::CalibError;
 use crate::cloud::Cloud;
-use crate::config::{CalibConfig, GeometricConfig, IntensityConfig};
+use crate::config::{CalibConfig, GeometricConfig, IntensityConfig, RingMode};
 use crate::edges2d::{canny, chamfer};
 use crate::plane::{self, Plane};
 
@@ -52,6 +52,8 @@ pub struct LidarFeatures {
     pub edge_lines: usize,
     /// Large planes used for intensity images.
     pub large_planes: usize,
+    /// Rings found (ring features of a spinning LiDAR's frame; 0 = plane features).
+    pub rings: usize,
     /// A thinned copy of the cloud for the camera-side occlusion test.
     pub occluders: Vec<Point3<f32>>,
 }
@@ -74,6 +76,39 @@ pub fn extract_features(cloud: &Cloud, cfg: &CalibConfig, with_intensity: bool) 
         return Err(CalibError::NoLidarEdges { reason: format!("{} points: too few for any plane", cloud.len()) });
     }
     let pts: Vec<Point3<f64>> = cloud.points.iter().map(|p| p.p()).collect();
+    if cfg.rings.mode != RingMode::Off {
+        let rings = crate::rings::rings(cloud, &cfg.rings);
+        if rings.is_empty() && cfg.rings.mode == RingMode::On {
+            return Err(CalibError::NoLidarEdges {
+                reason: format!(
+                    "rings.mode = \"on\" but the {} points' elevations do not form ≥ {} rings (gaps of {}°)",
+                    pts.len(),
+                    cfg.rings.min_rings,
+                    cfg.rings.ring_gap_deg
+                ),
+            });
+        }
+        if !rings.is_empty() {
+            let mut edges = crate::rings::ring_edges(cloud, &rings, &cfg.rings);
+            if !with_intensity {
+                edges.retain(|e| e.kind == EdgeKind::Geometric);
+            }
+            let geometric = edges.iter().filter(|e| e.kind == EdgeKind::Geometric).count();
+            if edges.is_empty() {
+                return Err(CalibError::NoLidarEdges {
+                    reason: format!("no edges in {} points along {} rings", pts.len(), rings.len()),
+                });
+            }
+            return Ok(LidarFeatures {
+                geometric,
+                intensity: edges.len() - geometric,
+                rings: rings.len(),
+                edges,
+                occluders: pts.iter().map(|p| p.cast::<f32>()).collect(),
+                ..Default::default()
+            });
+        }
+    }
     let (geo, voxel_planes, edge_lines) = geometric_edges(&pts, &cfg.geometric);
     let mut f = LidarFeatures { geometric: geo.len(), voxel_planes, edge_lines, edges: geo, ..Default::default() };
     if with_intensity && cfg.intensity.enabled {

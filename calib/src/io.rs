@@ -618,17 +618,28 @@ pub struct BagData {
     pub intrinsics: Option<CameraIntrinsics>,
 }
 
-/// Reads `/lidar/points` (first `max_lidar_frames`), `/camera/image_raw` and `/camera/camera_info` frames.
+/// Reads the first `max_lidar_frames` full LiDAR frames — `/livox/lidar` in a `humanoid run` log (whose
+/// `/lidar/points` is downsampled), else `/lidar/points` (a `humanoid sim record` dataset) — and `/camera/image_raw`,
+/// `/camera/camera_info`.
 pub fn read_bag(path: &Path, max_lidar_frames: usize, max_images: usize) -> Result<BagData, CalibError> {
     let reader = msgs::McapReader::open(path).map_err(|e| fmt_err(path, e.to_string()))?;
     let mut out = BagData::default();
+    let mut livox: Vec<LidarFrame> = Vec::new();
     for m in reader {
         let m = m.map_err(|e| fmt_err(path, e.to_string()))?;
-        match m.topic.as_str() {
-            "/lidar/points" if out.lidar.len() < max_lidar_frames => {
+        let frames = match m.topic.as_str() {
+            "/livox/lidar" => Some(&mut livox),
+            "/lidar/points" => Some(&mut out.lidar),
+            _ => None,
+        };
+        if let Some(frames) = frames {
+            if frames.len() < max_lidar_frames {
                 let pc: sensor_msgs::PointCloud2 = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
-                out.lidar.push(LidarFrame::from_pointcloud2(&pc).map_err(|e| fmt_err(path, e.to_string()))?);
+                frames.push(LidarFrame::from_pointcloud2(&pc).map_err(|e| fmt_err(path, e.to_string()))?);
             }
+            continue;
+        }
+        match m.topic.as_str() {
             "/camera/image_raw" if out.images.len() < max_images => {
                 let im: sensor_msgs::Image = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
                 out.images.push(Image::from_ros(&im).map_err(|e| fmt_err(path, e.to_string()))?);
@@ -640,9 +651,13 @@ pub fn read_bag(path: &Path, max_lidar_frames: usize, max_images: usize) -> Resu
             }
             _ => {}
         }
-        if out.lidar.len() >= max_lidar_frames && out.images.len() >= max_images && out.intrinsics.is_some() {
+        let lidar_done = out.lidar.len().max(livox.len()) >= max_lidar_frames;
+        if lidar_done && out.images.len() >= max_images && out.intrinsics.is_some() {
             break;
         }
+    }
+    if !livox.is_empty() {
+        out.lidar = livox;
     }
     Ok(out)
 }

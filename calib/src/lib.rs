@@ -2,7 +2,8 @@
 //! that re-estimates the extrinsic after impacts (the fusion supplement's Alg. S3). It owns: reading clouds (PCD
 //! ascii/binary/binary_compressed, PLY), camera models (ROS camera_info YAML) and extrinsic files; accumulating LiDAR
 //! frames into a dense cloud; LiDAR edge features (depth-continuous geometric edges from voxel RANSAC planes, and
-//! intensity edges from per-plane virtual intensity images, Eq. 1–4); image edges (Canny with sub-pixel positions and
+//! intensity edges from per-plane virtual intensity images, Eq. 1–4; for one frame of a spinning LiDAR, depth and
+//! intensity jumps along its rings, [`rings`]); image edges (Canny with sub-pixel positions and
 //! contour-length filtering); matching and solving (point-to-line residuals, Eq. 5–6, Levenberg–Marquardt on SE(3)
 //! with a robust loss, coarse-to-fine gates and a rotation search); and the online recalibrator ([`online`]).
 //!
@@ -17,6 +18,7 @@ pub mod io;
 pub mod online;
 pub mod overlay;
 pub mod plane;
+pub mod rings;
 pub mod solve;
 
 pub use cloud::{Cloud, CloudPoint};

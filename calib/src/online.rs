@@ -11,19 +11,22 @@
 //! baseline for `trigger_frames` frames in a row triggers a re-estimation on the recent frames: the fusion
 //! supplement's Alg. S3 — Cayley rotation parameters ω and translation p, damped Gauss–Newton steps
 //! δ = −(JᵀJ + λI)⁻¹Jᵀr, applied with the step size η = η0 / (1 + σ²), σ² the estimate's own rotation variance
-//! (from JᵀJ) in units of `sigma_ref_deg`², so a poorly constrained update moves slowly. The new extrinsic is
+//! (from JᵀJ) in units of `sigma_ref_deg`², so a poorly constrained update moves slowly. Coarse gates solve for
+//! the rotation alone; by default the fine gates do too (`online.translation = false`: a knock bends the bracket, and
+//! over a one-second window a shift trades against the rotation), else they solve all six with a prior tying the
+//! translation to its value before the update. The new extrinsic is
 //! applied at once (the next frame uses it) and every update is logged ([`RecalibEvent`], `tracing` at info).
 //!
 //! Runtime API, per camera frame (the host calls these from its camera thread):
 //! 1. [`OnlineCalibrator::set_lidar_edges`] whenever a new dense cloud (the odometry's local map around the LiDAR,
 //!    in the LiDAR frame) has been turned into features with [`crate::extract_features`] — every few seconds;
 //! 2. [`OnlineCalibrator::push_imu`] for every IMU sample (impact detection);
-//! 3. [`OnlineCalibrator::push_camera_frame`] with the image and the head joint angles at its exposure time; it
-//!    returns a [`FrameReport`] (residual, whether an update happened);
+//! 3. [`OnlineCalibrator::push_camera_frame`] with the image, the head joint angles at its exposure time and the
+//!    LiDAR's pose then in the frame the edges are in (`T_edges_lidar`, from the odometry; identity when the robot
+//!    stands still); it returns a [`FrameReport`] (residual, whether an update happened);
 //! 4. [`OnlineCalibrator::t_camera_lidar`] gives the extrinsic to use for that frame (head chain + current bracket).
 
 use std::collections::VecDeque;
-use std::num::NonZero;
 
 use kinematics::RobotModel;
 use msgs::{CameraIntrinsics, ImuSample, Stamp};
@@ -71,7 +74,8 @@ pub struct FrameReport {
 
 struct Frame {
     stamp: Stamp,
-    t_head_lidar: Isometry3<f64>,
+    /// Edge points (edge-cloud frame) into the head frame at this frame's time.
+    t_head_edges: Isometry3<f64>,
     edges: ImageEdges,
     residual: f64,
 }
@@ -85,6 +89,8 @@ pub struct OnlineCalibrator {
     proj: Projector,
     t_camera_head: Isometry3<f64>,
     lidar_edges: Vec<EdgePoint>,
+    /// The thinned cloud for the camera-side visibility test (edge-cloud frame).
+    occluders: Vec<Point3<f32>>,
     window: VecDeque<Frame>,
     baseline: Option<f64>,
     warmup: Vec<f64>,
@@ -123,6 +129,7 @@ impl OnlineCalibrator {
             proj: Projector::new(intrinsics),
             t_camera_head: t_head_camera.inverse(),
             lidar_edges: Vec::new(),
+            occluders: Vec::new(),
             window: VecDeque::new(),
             baseline: None,
             warmup: Vec::new(),
@@ -136,6 +143,7 @@ impl OnlineCalibrator {
     /// Replaces the LiDAR edges (in the LiDAR frame) the camera frames are matched against.
     pub fn set_lidar_edges(&mut self, features: &LidarFeatures) {
         self.lidar_edges = features.edges.clone();
+        self.occluders = features.occluders.clone();
     }
 
     /// The current estimate of the static bracket `T_head_camera`.
@@ -168,8 +176,9 @@ impl OnlineCalibrator {
 
     fn frame_residual(&self, t_camera_lidar: &Isometry3<f64>, edges: &ImageEdges) -> (f64, usize) {
         let index = EdgeIndex::new(edges);
+        let occl = (!self.occluders.is_empty()).then_some(self.occluders.as_slice());
         let m =
-            find_matches(&self.lidar_edges, t_camera_lidar, &self.proj, &index, &self.solver, self.cfg.gate_px, None);
+            find_matches(&self.lidar_edges, t_camera_lidar, &self.proj, &index, &self.solver, self.cfg.gate_px, occl);
         let r2: f64 = m
             .iter()
             .map(|mm| {
@@ -180,21 +189,23 @@ impl OnlineCalibrator {
         (if m.is_empty() { f64::NAN } else { (r2 / m.len() as f64).sqrt() }, m.len())
     }
 
-    /// One camera frame at head joints `(q_pan, q_tilt)`: monitor, and re-estimate when triggered.
+    /// One camera frame at head joints `(q_pan, q_tilt)`, the LiDAR then at `t_edges_lidar` in the frame of the
+    /// edges given to [`Self::set_lidar_edges`]: monitor, and re-estimate when triggered.
     pub fn push_camera_frame(
         &mut self,
         stamp: Stamp,
         gray: &Gray,
         q_pan: f64,
         q_tilt: f64,
+        t_edges_lidar: &Isometry3<f64>,
     ) -> Result<FrameReport, CalibError> {
         if self.lidar_edges.is_empty() {
             return Err(CalibError::Input { reason: "no LiDAR edges yet: call set_lidar_edges first".into() });
         }
         let edges = detect_image_edges(gray, &self.image)?;
-        let t_head_lidar = self.t_head_lidar(q_pan, q_tilt);
-        let (residual, matches) = self.frame_residual(&(self.t_camera_head * t_head_lidar), &edges);
-        self.window.push_back(Frame { stamp, t_head_lidar, edges, residual });
+        let t_head_edges = self.t_head_lidar(q_pan, q_tilt) * t_edges_lidar.inverse();
+        let (residual, matches) = self.frame_residual(&(self.t_camera_head * t_head_edges), &edges);
+        self.window.push_back(Frame { stamp, t_head_edges, edges, residual });
         while self.window.front().is_some_and(|f| stamp.secs_since(f.stamp) > self.cfg.window_s) {
             self.window.pop_front();
         }
@@ -273,26 +284,39 @@ impl OnlineCalibrator {
         let mut iterations = 0;
         let (mut eta, mut sigma_rot_deg, mut n_matches) = (self.cfg.eta0, f64::NAN, 0);
         let indices: Vec<EdgeIndex> = idx.iter().map(|&i| EdgeIndex::new(&self.window[i].edges)).collect();
-        let k = NonZero::new(1).expect("1");
-        let _ = k;
-        'outer: for gate in gates {
+        let occluders: Vec<Vec<Point3<f32>>> = idx
+            .iter()
+            .map(|&i| {
+                let t = self.window[i].t_head_edges.cast::<f32>();
+                self.occluders.iter().map(|o| t * o).collect()
+            })
+            .collect();
+        // A knock bends the bracket: rotation by degrees, translation by millimetres. The coarse gates (where
+        // wrong matches are common) solve for the rotation alone; the fine gates for all six parameters, the
+        // translation tied to its value before the update by a prior of `translation_prior_m` (in pixel units:
+        // the residuals are ~1 px).
+        let p_before = p;
+        let prior = 1.0 / self.cfg.translation_prior_m.powi(2);
+        'outer: for (gi, gate) in gates.into_iter().enumerate() {
+            let rotation_only = gi < 2 || !self.cfg.translation;
             for _ in 0..(self.cfg.max_iterations / gates.len()).max(1) {
                 let t = Isometry3::from_parts(Translation3::from(p), UnitQuaternion::from_matrix(&cayley(&w)));
                 // Matches of every frame, with points moved into the head frame.
-                let mut all: Vec<(Match, Isometry3<f64>)> = Vec::new();
+                let mut all: Vec<Match> = Vec::new();
                 for (j, &i) in idx.iter().enumerate() {
                     let f = &self.window[i];
                     let pts: Vec<EdgePoint> = self
                         .lidar_edges
                         .iter()
                         .map(|e| EdgePoint {
-                            p: f.t_head_lidar * e.p,
-                            dir: f.t_head_lidar.rotation * e.dir,
+                            p: f.t_head_edges * e.p,
+                            dir: f.t_head_edges.rotation * e.dir,
                             kind: e.kind,
                         })
                         .collect();
-                    let m = find_matches(&pts, &t, &self.proj, &indices[j], &self.solver, gate, None);
-                    all.extend(m.into_iter().map(|mm| (mm, t)));
+                    let occl = (!occluders[j].is_empty()).then_some(occluders[j].as_slice());
+                    let m = find_matches(&pts, &t, &self.proj, &indices[j], &self.solver, gate, occl);
+                    all.extend(m);
                 }
                 n_matches = all.len();
                 if all.len() < self.solver.min_matches {
@@ -309,7 +333,7 @@ impl OnlineCalibrator {
                     .collect();
                 let r_mat = cayley(&w);
                 let (mut jtj, mut jtr, mut wr2) = (Matrix6::zeros(), Vector6::zeros(), 0.0);
-                for (mm, _) in &all {
+                for mm in &all {
                     let pc = r_mat * mm.p.coords + p;
                     let Some((uv, jp)) = self.proj.project_jac(&pc) else { continue };
                     let r = mm.n.dot(&(uv - mm.q));
@@ -334,10 +358,25 @@ impl OnlineCalibrator {
                 let sigma2 = (sigma_rot_deg / self.cfg.sigma_ref_deg).powi(2);
                 eta = self.cfg.eta0 / (1.0 + sigma2);
                 let mut a = jtj;
+                let mut b = jtr;
                 for d in 0..6 {
                     a[(d, d)] += self.cfg.damping * jtj[(d, d)].max(1e-12) + 1e-12;
                 }
-                let Some(delta) = a.cholesky().map(|c| c.solve(&-jtr)) else { break 'outer };
+                for d in 3..6 {
+                    if rotation_only {
+                        // Translation held: decouple it and ask for no step.
+                        for e in 0..6 {
+                            a[(d, e)] = 0.0;
+                            a[(e, d)] = 0.0;
+                        }
+                        a[(d, d)] = 1.0;
+                        b[d] = 0.0;
+                    } else {
+                        a[(d, d)] += prior;
+                        b[d] += prior * (p[d - 3] - p_before[d - 3]);
+                    }
+                }
+                let Some(delta) = a.cholesky().map(|c| c.solve(&-b)) else { break 'outer };
                 w += delta.fixed_rows::<3>(0) * eta;
                 p += delta.fixed_rows::<3>(3) * eta;
                 iterations += 1;
@@ -373,9 +412,6 @@ impl OnlineCalibrator {
         self.window.iter().map(|f| (f.stamp, f.residual)).collect()
     }
 }
-
-#[allow(dead_code)]
-fn _unused(_: Point3<f64>) {}
 
 #[cfg(test)]
 mod tests {

@@ -6,8 +6,12 @@
 //! inside the current gate, the neighbours to look like a line, and the projected LiDAR edge direction to agree with
 //! the image edge; points the camera cannot see (behind nearer LiDAR points, a z-buffer) are left out.
 //! Levenberg–Marquardt on SE(3) (left perturbation in the camera frame, Huber loss) runs on fixed matches, then the
-//! matches are redone, through coarse-to-fine gates. When the initial alignment is poor a rotation search over a
-//! grid (scored by the image's edge-distance map) picks the starting point. The covariance is σ² H⁻¹ at the end.
+//! matches are redone, through coarse-to-fine gates. Large initial errors fall into false basins (a rotation traded
+//! for a translation: 3°/10 cm explain a few depths well), so a coarse pose search first scores a grid of rotations
+//! and cross-axis translations around the guess on the image's blurred edge-distance map, and the guess plus the best
+//! distinct cells are each refined (multi-start). The global check: the winner is the start with the most inliers
+//! at the last gate, and the result is `converged` only when at least `min_agreeing` starts end there. The
+//! covariance is σ² H⁻¹ at the end.
 
 use std::num::NonZero;
 use std::time::Instant;
@@ -31,7 +35,8 @@ use crate::io::Gray;
 pub struct CalibResult {
     pub t_camera_lidar: Isometry3<f64>,
     pub converged: bool,
-    /// RMS of the point-to-line residuals of the final matches, pixels.
+    /// RMS of the point-to-line residuals of the final matches (the inliers of the last gate, `thresholds_px`'s
+    /// last value, 0.7 px by default), pixels.
     pub rmse_px: f64,
     pub matched_points: usize,
     pub matched_geometric: usize,
@@ -42,7 +47,18 @@ pub struct CalibResult {
     pub image_edges: usize,
     /// Covariance of the left perturbation `[δθ (rad); δt (m)]` in the camera frame, σ² H⁻¹.
     pub covariance: Matrix6<f64>,
+    /// Final-gate matches over the LiDAR edge points that project into the image at the result.
+    pub inlier_share: f64,
+    /// Whether the coarse pose search ran (it feeds the multi-start).
     pub rotation_searched: bool,
+    /// Starts refined, and how many of them ended at the result (within `agree_deg`/`agree_m`).
+    pub starts: usize,
+    pub starts_agreeing: usize,
+    /// Whether the refinement from the initial guess alone reached the result (false: the search rescued it).
+    pub init_basin: bool,
+    /// Every start's end: the estimate, its final-gate matches and RMSE (the initial guess's first).
+    pub start_outcomes: Vec<(Isometry3<f64>, usize, f64)>,
+    /// Matching rounds of the chosen start.
     pub iterations: usize,
     pub seconds: f64,
 }
@@ -351,64 +367,91 @@ pub fn levenberg_marquardt(
     (t, small)
 }
 
-/// Score of an estimate for the rotation search: Σ exp(−d²/2s²) over the points, d from the edge-distance map.
-fn alignment_score(points: &[EdgePoint], t: &Isometry3<f64>, proj: &Projector, edges: &ImageEdges, s: f64) -> f64 {
-    let w = edges.map.width;
+/// The distance-transform score map of the image edges: `exp(−d²/2s²)` per pixel, `d` the distance to the nearest
+/// edge pixel (a blurred edge image; the blur `s` sets how far the score reaches).
+fn score_map(edges: &ImageEdges, s: f64) -> Vec<f32> {
+    let k = -1.0 / (2.0 * s * s) as f32;
+    edges.distance.iter().map(|d| (d * d * k).exp()).collect()
+}
+
+/// Alignment of an estimate: the sum of the score map under the projected points.
+fn alignment_score(points: &[EdgePoint], t: &Isometry3<f64>, proj: &Projector, map: &[f32], w: usize) -> f64 {
     points
         .iter()
         .map(|e| {
             let pc = t * e.p;
             match proj.project(&pc.coords) {
-                Some(uv) if proj.inside(&uv, 0.0) => {
-                    let d = f64::from(edges.distance[uv.y.round() as usize * w + uv.x.round() as usize]);
-                    (-d * d / (2.0 * s * s)).exp()
-                }
+                Some(uv) if proj.inside(&uv, 0.0) => f64::from(map[uv.y.round() as usize * w + uv.x.round() as usize]),
                 _ => 0.0,
             }
         })
         .sum()
 }
 
-/// Grid search over rotations (left perturbations about the camera axes) around `t0`, coarse then fine.
-fn rotation_search(
+/// A rotation about the camera centre (left perturbation by `w`, radians) followed by a camera-frame shift `dt`.
+fn perturbed(t: &Isometry3<f64>, w: &Vector3<f64>, dt: &Vector3<f64>) -> Isometry3<f64> {
+    let dr = UnitQuaternion::from_scaled_axis(*w);
+    Isometry3::from_parts((dr * t.translation.vector + dt).into(), dr * t.rotation)
+}
+
+/// The coarse pose search: a grid over rotations (about the camera centre) and camera-frame translations around
+/// `t0`, scored by [`alignment_score`] with a blur as wide as the grid step in pixels (coarse-to-fine: the refinement
+/// gates take over from there). Returns the initial score and the `keep` best cells that are at least two grid steps
+/// apart from each other (the distinct basins the multi-start refines), best first.
+fn pose_search(
     points: &[EdgePoint],
     t0: &Isometry3<f64>,
     proj: &Projector,
     edges: &ImageEdges,
     half_deg: f64,
-) -> (Isometry3<f64>, f64, f64) {
-    let stride = (points.len() / 2500).max(1);
+    half_m: f64,
+    keep: usize,
+) -> (f64, Vec<(Isometry3<f64>, f64)>) {
+    let stride = (points.len() / 500).max(1);
     let sample: Vec<EdgePoint> = points.iter().step_by(stride).copied().collect();
-    let s_px = 2.0;
-    let initial = alignment_score(&sample, t0, proj, edges, s_px);
-    let mut best = (*t0, initial);
-    for (half, step) in [(half_deg, half_deg / 4.0), (half_deg / 4.0, half_deg / 16.0)] {
-        let n = (half / step).round() as i32;
-        let centre = best.0;
-        let grid: Vec<(i32, i32, i32)> =
-            (-n..=n).flat_map(|a| (-n..=n).flat_map(move |b| (-n..=n).map(move |c| (a, b, c)))).collect();
-        let cand = grid
-            .par_iter()
-            .map(|&(a, b, c)| {
-                let d = Vector6::new(
-                    (a as f64 * step).to_radians(),
-                    (b as f64 * step).to_radians(),
-                    (c as f64 * step).to_radians(),
-                    0.0,
-                    0.0,
-                    0.0,
-                );
-                // Rotate about the camera centre (translation rotated with it would move the camera).
-                let dr = UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2]));
-                let t = Isometry3::from_parts((dr * centre.translation.vector).into(), dr * centre.rotation);
-                (t, alignment_score(&sample, &t, proj, edges, s_px))
+    let (nr, nt) = (4i32, 2i32);
+    let (rstep, tstep) = ((half_deg / nr as f64).to_radians(), half_m / nt as f64);
+    // The blur: the pixel shift of one rotation step, so that neighbouring cells see each other's basin.
+    let s_px = (proj.c.fx * rstep).clamp(2.0, 12.0);
+    let map = score_map(edges, s_px);
+    let width = edges.map.width;
+    let initial = alignment_score(&sample, t0, proj, &map, width);
+    let rots: Vec<[i32; 3]> =
+        (-nr..=nr).flat_map(|a| (-nr..=nr).flat_map(move |b| (-nr..=nr).map(move |c| [a, b, c]))).collect();
+    // Translations across the optical axis only: along it a shift barely moves the projection (it changes the
+    // scale by δz/z), and the refinement takes it from there.
+    let trans: Vec<[i32; 3]> = (-nt..=nt).flat_map(|a| (-nt..=nt).map(move |b| [a, b, 0])).collect();
+    let mut scored: Vec<([i32; 6], f64)> = rots
+        .par_iter()
+        .flat_map_iter(|r| {
+            let (sample, map) = (&sample, &map);
+            trans.iter().map(move |tr| {
+                let w = Vector3::new(r[0] as f64, r[1] as f64, r[2] as f64) * rstep;
+                let dt = Vector3::new(tr[0] as f64, tr[1] as f64, tr[2] as f64) * tstep;
+                let t = perturbed(t0, &w, &dt);
+                ([r[0], r[1], r[2], tr[0], tr[1], tr[2]], alignment_score(sample, &t, proj, map, width))
             })
-            .reduce(|| (centre, f64::MIN), |x, y| if y.1 > x.1 { y } else { x });
-        if cand.1 > best.1 {
-            best = cand;
+        })
+        .collect();
+    scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let mut picked: Vec<([i32; 6], f64)> = Vec::new();
+    for (cell, score) in scored {
+        if picked.len() >= keep {
+            break;
+        }
+        if picked.iter().all(|(c, _)| (0..6).map(|i| (c[i] - cell[i]).abs()).max().unwrap_or(0) >= 2) {
+            picked.push((cell, score));
         }
     }
-    (best.0, initial, best.1)
+    let out = picked
+        .into_iter()
+        .map(|(c, score)| {
+            let w = Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64) * rstep;
+            let dt = Vector3::new(c[3] as f64, c[4] as f64, c[5] as f64) * tstep;
+            (perturbed(t0, &w, &dt), score)
+        })
+        .collect();
+    (initial, out)
 }
 
 /// Covariance σ² H⁻¹ and the residual statistics of matches at `t`.
@@ -476,30 +519,111 @@ pub fn calibrate_with_features(
         });
     }
     let index = EdgeIndex::new(edges);
-    let mut t = *init;
-    let mut searched = false;
-    if s.rotation_search {
-        progress("rotation search", 0.3);
-        let (best, initial, score) = rotation_search(points, &t, &proj, edges, s.rotation_search_deg);
-        if score > 1.15 * initial {
-            tracing::info!(initial, score, "rotation search moved the start");
-            t = best;
-            searched = true;
-        }
-    }
     let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
+    // Starts: the initial guess, then the best distinct cells of the coarse pose search.
+    let mut starts = vec![*init];
+    let mut searched = false;
+    if s.rotation_search && s.starts > 1 {
+        progress("pose search", 0.2);
+        let (initial, cells) =
+            pose_search(points, init, &proj, edges, s.rotation_search_deg, s.translation_search_m, s.starts - 1);
+        tracing::debug!(initial, best = cells.first().map(|c| c.1), "pose search");
+        searched = true;
+        starts.extend(cells.into_iter().map(|c| c.0));
+    }
+    let gate = *s.thresholds_px.last().unwrap_or(&2.0);
+    let mut refined: Vec<Refined> = Vec::with_capacity(starts.len());
+    for (k, start) in starts.iter().enumerate() {
+        progress(&format!("refining start {} of {}", k + 1, starts.len()), 0.3 + 0.7 * k as f64 / starts.len() as f64);
+        refined.push(refine(points, start, &proj, &index, s, occl));
+    }
+    // The best start by its inliers at the final gate (the global check: a false basin explains fewer edges), ties
+    // by the residual.
+    let best_i = (0..refined.len())
+        .max_by(|&a, &b| {
+            let (ra, rb) = (&refined[a], &refined[b]);
+            ra.matches.len().cmp(&rb.matches.len()).then(rb.rmse.total_cmp(&ra.rmse))
+        })
+        .unwrap_or(0);
+    let start_outcomes: Vec<(Isometry3<f64>, usize, f64)> =
+        refined.iter().map(|r| (r.t, r.matches.len(), r.rmse)).collect();
+    let best = refined.remove(best_i);
+    let m = best.matches;
+    if m.len() < s.min_matches {
+        return Err(CalibError::Solver {
+            reason: format!(
+                "{} matches at the final {gate} px gate (need ≥ {}) from the best of {} starts: the edges do not agree",
+                m.len(),
+                s.min_matches,
+                starts.len()
+            ),
+        });
+    }
+    let t = best.t;
+    let agree = |x: &Isometry3<f64>| {
+        x.rotation.angle_to(&t.rotation).to_degrees() <= s.agree_deg
+            && (x.translation.vector - t.translation.vector).norm() <= s.agree_m
+    };
+    let agreeing = 1 + refined.iter().filter(|r| r.matches.len() >= s.min_matches && agree(&r.t)).count();
+    let from_init_agrees = best_i == 0 || agree(&start_outcomes[0].0);
+    let (covariance, rmse) = statistics(&m, &t, &proj, s);
+    let in_view =
+        points.iter().filter(|e| proj.project(&(t * e.p).coords).is_some_and(|uv| proj.inside(&uv, 1.0))).count();
+    let mg = m.iter().filter(|x| x.kind == EdgeKind::Geometric).count();
+    let need = s.min_agreeing.min(starts.len());
+    progress("done", 1.0);
+    Ok(CalibResult {
+        t_camera_lidar: t,
+        converged: best.converged && rmse.is_finite() && rmse < 0.5 * gate && agreeing >= need,
+        rmse_px: rmse,
+        matched_points: m.len(),
+        matched_geometric: mg,
+        matched_intensity: m.len() - mg,
+        inlier_share: m.len() as f64 / in_view.max(1) as f64,
+        lidar_edges: points.len(),
+        geometric_edges: features.geometric,
+        intensity_edges: features.intensity,
+        image_edges: edges.map.points.len(),
+        covariance,
+        rotation_searched: searched,
+        starts: starts.len(),
+        starts_agreeing: agreeing,
+        init_basin: from_init_agrees,
+        start_outcomes,
+        iterations: best.iterations,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// One start refined through the coarse-to-fine gates.
+struct Refined {
+    t: Isometry3<f64>,
+    converged: bool,
+    iterations: usize,
+    /// The matches at the final gate and their RMS residual.
+    matches: Vec<Match>,
+    rmse: f64,
+}
+
+fn refine(
+    points: &[EdgePoint],
+    start: &Isometry3<f64>,
+    proj: &Projector,
+    index: &EdgeIndex,
+    s: &SolverConfig,
+    occl: Option<&[Point3<f32>]>,
+) -> Refined {
+    let mut t = *start;
     let mut iterations = 0;
     let mut converged = false;
-    let n_gates = s.thresholds_px.len();
-    for (gi, &gate) in s.thresholds_px.iter().enumerate() {
-        progress(&format!("solving, gate {gate} px"), 0.4 + 0.6 * gi as f64 / n_gates as f64);
+    for &gate in &s.thresholds_px {
         for _ in 0..4 {
-            let m = find_matches(points, &t, &proj, &index, s, gate, occl);
+            let m = find_matches(points, &t, proj, index, s, gate, occl);
             iterations += 1;
             if m.len() < s.min_matches {
                 break;
             }
-            let (t_new, small) = levenberg_marquardt(&m, &t, &proj, s);
+            let (t_new, small) = levenberg_marquardt(&m, &t, proj, s);
             let change =
                 (t_new.rotation.angle_to(&t.rotation), (t_new.translation.vector - t.translation.vector).norm());
             t = t_new;
@@ -510,35 +634,9 @@ pub fn calibrate_with_features(
         }
     }
     let gate = *s.thresholds_px.last().unwrap_or(&2.0);
-    let m = find_matches(points, &t, &proj, &index, s, gate, occl);
-    if m.len() < s.min_matches {
-        return Err(CalibError::Solver {
-            reason: format!(
-                "{} matches at the final {gate} px gate (need ≥ {}): the edges do not agree",
-                m.len(),
-                s.min_matches
-            ),
-        });
-    }
-    let (covariance, rmse) = statistics(&m, &t, &proj, s);
-    let mg = m.iter().filter(|x| x.kind == EdgeKind::Geometric).count();
-    progress("done", 1.0);
-    Ok(CalibResult {
-        t_camera_lidar: t,
-        converged: converged && rmse.is_finite() && rmse < 0.5 * gate,
-        rmse_px: rmse,
-        matched_points: m.len(),
-        matched_geometric: mg,
-        matched_intensity: m.len() - mg,
-        lidar_edges: points.len(),
-        geometric_edges: features.geometric,
-        intensity_edges: features.intensity,
-        image_edges: edges.map.points.len(),
-        covariance,
-        rotation_searched: searched,
-        iterations,
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    let matches = find_matches(points, &t, proj, index, s, gate, occl);
+    let rmse = statistics(&matches, &t, proj, s).1;
+    Refined { t, converged, iterations, matches, rmse }
 }
 
 #[cfg(test)]

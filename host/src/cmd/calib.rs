@@ -25,7 +25,8 @@ pub struct LidarCameraArgs {
     /// Dense cloud in the LiDAR frame: PCD (ascii, binary, binary_compressed) or PLY, with x y z [intensity].
     #[arg(long, conflicts_with = "bag", required_unless_present = "bag")]
     cloud: Option<PathBuf>,
-    /// An MCAP recording: /lidar/points (the first --frames, static sensor), /camera/image_raw, /camera/camera_info.
+    /// An MCAP recording: full LiDAR frames (/livox/lidar of a run log, else /lidar/points; the first --frames, static
+    /// sensor), /camera/image_raw, /camera/camera_info.
     #[arg(long)]
     bag: Option<PathBuf>,
     /// LiDAR frames to accumulate from --bag (a Mid-70 needs seconds: 20 frames = 2 s).
@@ -104,7 +105,7 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         let data =
             io::read_bag(bag, a.frames.max(1), usize::MAX).with_context(|| format!("--bag {}", bag.display()))?;
         if data.lidar.is_empty() {
-            bail!("--bag {}: no /lidar/points messages", bag.display());
+            bail!("--bag {}: no LiDAR frames on /livox/lidar or /lidar/points", bag.display());
         }
         let cloud = Cloud::from_static_frames(&data.lidar);
         let end = data.lidar.last().map(|f| f.stamp).unwrap_or_default();
@@ -162,9 +163,12 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     let (srot, strans) = r.sigmas();
     if !r.converged && !a.force {
         bail!(
-            "the solver did not converge (RMSE {:.3} px, {} matches); {} not written (--force writes it anyway)",
+            "the solver did not converge (RMSE {:.3} px, {} matches, {} of {} starts agree on the result); {} not \
+             written (--force writes it anyway)",
             r.rmse_px,
             r.matched_points,
+            r.starts_agreeing,
+            r.starts,
             a.out.display()
         );
     }
@@ -196,7 +200,12 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         let j = serde_json::json!({
             "converged": r.converged,
             "reprojection_rmse_px": r.rmse_px,
+            "rmse_gate_px": cfg.solver.thresholds_px.last(),
             "matched_points": r.matched_points,
+            "inlier_share": r.inlier_share,
+            "starts": r.starts,
+            "starts_agreeing": r.starts_agreeing,
+            "initial_guess_basin": r.init_basin,
             "matched_geometric": r.matched_geometric,
             "matched_intensity": r.matched_intensity,
             "rotation_change_deg": rot_change,
