@@ -330,6 +330,29 @@ fn replay_of_the_log_reproduces_the_odometry() {
     assert_eq!(r["imu_samples"], v["imu_samples"], "{r} vs {v}");
     assert_eq!(r["logged_poses"], v["odom_poses"], "{r} vs {v}");
     assert!(r["poses"].as_u64().unwrap() > 0, "the odometry produced poses: {r}");
+
+    // `humanoid slam odom` reads a run's log too: its full frames (/livox/lidar, not the downsampled /lidar/points)
+    // and mounts (/tf_static) give the same filter the same input, so the same poses.
+    let tum = dir.path().join("odom.tum");
+    let out = Command::new(bin())
+        .args(["slam", "odom", "--json", "--bag", log.to_str().unwrap(), "--out", tum.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let logged = odometry_poses(&messages(&log), "/odom");
+    let text = std::fs::read_to_string(&tum).unwrap();
+    let offline: Vec<Vec<f64>> = text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .map(|l| l.split_whitespace().map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(offline.len(), logged.len(), "one offline pose per logged pose");
+    let worst = offline
+        .iter()
+        .zip(&logged)
+        .map(|(o, (_, p))| (nalgebra::Vector3::new(o[1], o[2], o[3]) - p.translation.vector).norm())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-6, "slam odom on the log = the runtime's odometry: worst {worst:e} m");
 }
 
 /// `--physics`: the servos drive the rapier3d multibody. Standing stays up and reads the IMU; the open-loop online walk

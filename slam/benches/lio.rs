@@ -5,7 +5,7 @@
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use msgs::{ImuSample, LidarFrame, LidarPoint, Stamp};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use slam::lio::{Extrinsics, Lio, LioConfig};
@@ -14,8 +14,11 @@ const START: i64 = 1_700_000_000_000_000_000;
 
 fn pose(t: f64) -> Isometry3<f64> {
     let w = std::f64::consts::TAU * 2.0 * t;
-    let g = ((t - 1.5) / 1.0).clamp(0.0, 1.0);
-    let x = if t < 1.5 { 0.0 } else { 0.12 * (t - 1.5) - 0.06 * g.min(1.0) + 0.06 * (g - 1.0).max(-1.0) + 0.06 };
+    // Still until 1.5 s, then a smooth start (smoothstep over 1 s: no velocity or acceleration jumps, which an
+    // IMU sampled from this pose would turn into impulses) to 0.12 m/s with the sway growing alike.
+    let u = (t - 1.5).clamp(0.0, 1.0);
+    let g = u * u * (3.0 - 2.0 * u);
+    let x = 0.12 * (u.powi(3) - 0.5 * u.powi(4)) + 0.12 * (t - 2.5).max(0.0);
     Isometry3::from_parts(
         Translation3::new(-2.0 + x, -0.5 + 0.012 * g * w.sin(), 0.3 + 0.004 * g * (2.0 * w).cos()),
         UnitQuaternion::from_euler_angles(0.035 * g * w.sin(), 0.05 + 0.015 * g * (2.0 * w).sin(), 0.02 * g * w.sin()),
@@ -122,17 +125,41 @@ fn bench(c: &mut Criterion) {
         feed_imu(&mut lio, k);
         let _ = lio.push_lidar(f);
     }
-    let _ = Point3::<f64>::origin();
     let n = frames[40].points.len();
+    // The stage split of one run of the benchmarked frame (for the report; not part of the timing).
+    for _ in 0..3 {
+        let mut l = lio.clone();
+        feed_imu(&mut l, 40);
+        if let Ok(Some(o)) = l.push_lidar(&frames[40]) {
+            let d = &o.diagnostics;
+            eprintln!(
+                "stages: total {:.3} ms = deskew+downsample {:.3} + update {:.3} (associate {:.3}, {} iterations) \
+                 + map {:.3}; {} points, {} downsampled, {} matched, {} used",
+                o.ms_total,
+                d.ms_deskew,
+                d.ms_update,
+                d.ms_associate,
+                d.iterations,
+                d.ms_map,
+                d.points_valid,
+                d.points_downsampled,
+                d.points_matched,
+                o.points_used
+            );
+        }
+    }
     c.bench_function(&format!("lio_frame_{n}_points"), |b| {
-        b.iter_batched(
+        // By reference: the cloned filter (its whole map) is dropped outside the timing, as it is not per frame.
+        // One clone per iteration, made just before: the live filter touches its local map every frame, whereas
+        // a batch of clones made ahead would leave each map cold in the cache.
+        b.iter_batched_ref(
             || {
                 let mut l = lio.clone();
                 feed_imu(&mut l, 40);
                 l
             },
-            |mut l| l.push_lidar(&frames[40]).map(|o| o.map(|o| o.points_used)),
-            BatchSize::LargeInput,
+            |l| l.push_lidar(&frames[40]).map(|o| o.map(|o| o.points_used)),
+            BatchSize::PerIteration,
         )
     });
 }

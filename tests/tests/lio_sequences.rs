@@ -1,7 +1,9 @@
 //! The LiDAR-inertial odometry on simulated sequences (LiDAR + IMU only, generated in memory, the four worlds in
 //! parallel): ≥ 60 s of scripted walking with sway, bounce and servo vibration in the room, the lab and the
-//! courtyard must stay within 2 cm ATE (SE(3)-aligned, as evo) without diverging; in the corridor the degeneracy
-//! along its axis must be detected and the estimate stay within 10 cm; bad frames are skipped and the filter goes on.
+//! courtyard must stay within 2 cm ATE (SE(3)-aligned, as evo) without diverging and be (almost) never called
+//! degenerate; in the corridor (its ends moved beyond the LiDAR's range) the degeneracy along its axis must be
+//! detected and the estimate stay within 10 cm; bad frames are skipped and the filter goes on; KISS-ICP and
+//! small_gicp run on the same frames and our ATE must be at most a third of the better one's.
 
 use std::collections::HashMap;
 use std::sync::OnceLock;
@@ -23,9 +25,33 @@ struct Run {
     skipped: Vec<String>,
 }
 
+/// The shipped corridor with its two ends moved out to x = ±300 m, beyond the LiDAR's range (the shipped one ends
+/// 25 m ahead of the start, and that end wall fixes the axis): along the axis only the door edges and an
+/// extinguisher constrain a scan, a truly degenerate corridor. The robot's 60 s walk stays between the doors.
+fn long_corridor(text: &str) -> String {
+    let mut t = text.to_owned();
+    for (from, to) in [
+        ("from = [-15.0, -1.0]\nto = [15.0, -1.0]", "from = [-300.0, -1.0]\nto = [300.0, -1.0]"),
+        ("from = [-15.0, 1.0]\nto = [15.0, 1.0]", "from = [-300.0, 1.0]\nto = [300.0, 1.0]"),
+        ("from = [-15.0, -1.0]\nto = [-15.0, 1.0]", "from = [-300.0, -1.0]\nto = [-300.0, 1.0]"),
+        ("from = [15.0, -1.0]\nto = [15.0, 1.0]", "from = [300.0, -1.0]\nto = [300.0, 1.0]"),
+        ("center = [14.94, 0.0, 2.1]", "center = [299.94, 0.0, 2.1]"), // the exit sign stays on the end wall
+    ] {
+        assert!(t.contains(from), "config/worlds/corridor.toml changed: no `{from}`");
+        t = t.replacen(from, to, 1);
+    }
+    t
+}
+
 fn generate(world: &str, duration_s: f64) -> LidarImuRun {
     let root = humanoid_tests::workspace_root();
-    let w = World::load(&root.join(format!("config/worlds/{world}.toml"))).expect("world loads");
+    let path = root.join(format!("config/worlds/{world}.toml"));
+    let w = if world == "corridor" {
+        let text = std::fs::read_to_string(&path).expect("corridor.toml");
+        World::from_toml_str(&long_corridor(&text), &path).expect("long corridor loads")
+    } else {
+        World::load(&path).expect("world loads")
+    };
     let cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors.toml loads");
     let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot.toml loads");
     let motion = ScriptedMotion::new(&cfg.motion, &w, &model, SEED).expect("motion");
@@ -104,6 +130,24 @@ fn report(name: &str, run: &Run) -> traj::TrajMetrics {
             );
         }
     }
+    // The translation information's weakest direction over the run: its share of the points' information and
+    // the LiDAR-only position σ along it (percentiles 10/50/90), and how often it lies along world x/y/z.
+    let pct = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let at = |q: f64| v.get(((v.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN);
+        [at(0.1), at(0.5), at(0.9)]
+    };
+    let upd_only: Vec<_> = run.outputs.iter().map(|o| &o.diagnostics).filter(|d| d.updated).collect();
+    let share = pct(upd_only.iter().map(|d| d.info_share_trans[0]).collect());
+    let sigma = pct(upd_only.iter().map(|d| 1.0 / d.info_eig_trans[0].max(1e-12).sqrt()).collect());
+    let axis = |k: usize| upd_only.iter().filter(|d| d.weakest_dir[k].abs() > 0.9).count();
+    eprintln!(
+        "{name}: weakest share p10/50/90 {share:.4?} sigma_m {sigma:.4?} along x/y/z {}/{}/{} of {}",
+        axis(0),
+        axis(1),
+        axis(2),
+        upd_only.len()
+    );
     let ms: Vec<f64> = run.outputs.iter().map(|o| o.ms_total).collect();
     let (med, p95) = traj::timing_summary(&ms);
     let degen = run.outputs.iter().filter(|o| o.degenerate).count();
@@ -159,16 +203,32 @@ fn courtyard_within_2cm() {
 fn corridor_degeneracy_is_detected_and_estimate_stays_within_10cm() {
     let run = &runs()["corridor"];
     let m = report("corridor", run);
+    // The corridor's ends are beyond the LiDAR's range (`long_corridor`): only door edges and an extinguisher
+    // constrain its axis.
+    let n = run.outputs.len();
     let degenerate = run.outputs.iter().filter(|o| o.degenerate).count();
-    assert!(degenerate as f64 > 0.3 * run.outputs.len() as f64, "{degenerate} of {} degenerate", run.outputs.len());
-    // The weak direction is the corridor's axis (world x at the start: the robot starts heading +x).
-    let along = run.outputs.iter().flat_map(|o| o.diagnostics.weak_dirs.iter()).filter(|d| d[0].abs() > 0.9).count();
-    assert!(along > 0, "no weak direction along the corridor");
+    assert!(degenerate * 10 >= n * 9, "{degenerate} of {n} frames degenerate");
+    // The weak direction is the corridor's axis (world x: the robot starts heading +x and walks along it).
+    let along = run
+        .outputs
+        .iter()
+        .filter(|o| o.degenerate && o.diagnostics.weak_dirs.iter().any(|d| d[0].abs() > 0.95))
+        .count();
+    assert!(along * 10 >= degenerate * 9, "weak direction along the corridor in {along} of {degenerate} frames");
+    let across = run.outputs.iter().flat_map(|o| o.diagnostics.weak_dirs.iter()).filter(|d| d[0].abs() < 0.5).count();
+    assert_eq!(across, 0, "weak directions across the corridor");
     assert!(m.ate.max <= 0.10, "corridor: largest error {} m", m.ate.max);
-    // And the room is not called degenerate.
-    let room = &runs()["room"];
-    let rd = room.outputs.iter().filter(|o| o.degenerate).count();
-    assert!(rd * 20 < room.outputs.len(), "room: {rd} degenerate frames");
+    assert!(m.ate.rmse <= 0.05, "corridor: ATE {} m", m.ate.rmse);
+}
+
+#[test]
+fn rooms_lab_and_courtyard_are_not_called_degenerate() {
+    for w in ["room", "lab", "courtyard"] {
+        let run = &runs()[w];
+        let d = run.outputs.iter().filter(|o| o.degenerate).count();
+        eprintln!("{w}: {d} of {} frames degenerate", run.outputs.len());
+        assert!(d * 20 <= run.outputs.len(), "{w}: {d} of {} frames degenerate", run.outputs.len());
+    }
 }
 
 #[test]
@@ -221,14 +281,14 @@ fn bad_frames_are_skipped_with_a_reason_and_the_filter_goes_on() {
     assert!(m.ate.rmse <= 0.02, "ATE {} after bad frames", m.ate.rmse);
 }
 
-/// KISS-ICP and small_gicp (peers.md) on the same four sequences, side by side with ours: ATE (SE(3)-aligned, as
-/// evo) and per-frame time. Prints the table; asserts that the peers ran and that ours is the most accurate.
-/// The peers see the first `LIO_PEERS_SECONDS` (default 20 s, to keep CI short; 60 for the full table) and our ATE
-/// is taken over the same span.
+/// KISS-ICP and small_gicp (peers.md, their recommended settings; KISS-ICP deskews, small_gicp cannot) on the same
+/// frames of the four sequences, side by side with ours: ATE (SE(3)-aligned, as evo) over the whole 60 s and over
+/// the first 20 s, and the median per-frame time. Prints the table; asserts that the peers ran and that our ATE is
+/// at most a third of the better peer's on every sequence. `LIO_PEERS_SECONDS` shortens the span for a quick look.
 #[test]
 fn peers_side_by_side() {
     let Some(py) = humanoid_tests::python_with(&["kiss_icp", "small_gicp", "numpy", "scipy"]) else { return };
-    let secs: f64 = std::env::var("LIO_PEERS_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(20.0);
+    let secs: f64 = std::env::var("LIO_PEERS_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(DURATION_S);
     let n_frames = (secs * 10.0).round() as usize;
     let dir = tempfile::tempdir().expect("tempdir");
     let worlds = ["room", "lab", "courtyard", "corridor"];
@@ -304,18 +364,21 @@ with ProcessPoolExecutor(2) as ex:
     let d = dir.path().to_str().expect("utf-8 path");
     humanoid_tests::run_python(&py, script, &[d, &worlds.join(",")]);
 
-    eprintln!("first {secs} s of each sequence");
-    eprintln!(
-        "| sequence | ours ATE (m) | ours ms/frame | KISS-ICP ATE | KISS-ICP ms | small_gicp ATE | small_gicp ms |"
-    );
+    let short = secs.min(20.0);
+    eprintln!("ATE over the first {secs} s (and the first {short} s) of each sequence; median ms per frame");
+    eprintln!("| sequence | ours ATE (m) | ours ms | KISS-ICP ATE | KISS-ICP ms | small_gicp ATE | small_gicp ms |");
     eprintln!("| --- | --- | --- | --- | --- | --- | --- |");
     let mut ratios = Vec::new();
     for w in worlds {
         let run = &runs()[w];
         let t_lidar_base = run.data.t_base_lidar.inverse();
+        let ate_until = |est: &[(Stamp, Isometry3<f64>)], s: f64| {
+            let until = run.data.start.add_secs(s);
+            let part: Vec<_> = est.iter().filter(|(t, _)| *t <= until).copied().collect();
+            traj::evaluate(&part, &run.data.truth).expect("metrics").ate.rmse
+        };
+        let ours = (ate_until(&run.est, secs), ate_until(&run.est, short));
         let until = run.data.start.add_secs(secs);
-        let ours_est: Vec<_> = run.est.iter().filter(|(t, _)| *t <= until).copied().collect();
-        let ours = traj::evaluate(&ours_est, &run.data.truth).expect("ours").ate.rmse;
         let ms: Vec<f64> = run.outputs.iter().filter(|o| o.stamp <= until).map(|o| o.ms_total).collect();
         let (ours_ms, _) = traj::timing_summary(&ms);
         let mut cols = Vec::new();
@@ -333,15 +396,15 @@ with ProcessPoolExecutor(2) as ex:
                 est.push((Stamp(v[0] as i64), t_w_lidar * t_lidar_base));
                 ms.push(v[8]);
             }
-            let ate = traj::evaluate(&est, &run.data.truth).expect("peer metrics").ate.rmse;
-            cols.push((ate, traj::timing_summary(&ms).0));
+            assert!(est.len() + 15 >= n_frames.min(run.data.lidar.len()), "{w} {peer}: {} poses", est.len());
+            cols.push((ate_until(&est, secs), ate_until(&est, short), traj::timing_summary(&ms).0));
         }
         eprintln!(
-            "| {w} | {ours:.4} | {ours_ms:.2} | {:.4} | {:.1} | {:.4} | {:.1} |",
-            cols[0].0, cols[0].1, cols[1].0, cols[1].1
+            "| {w} | {:.4} ({:.4}) | {ours_ms:.2} | {:.4} ({:.4}) | {:.1} | {:.4} ({:.4}) | {:.1} |",
+            ours.0, ours.1, cols[0].0, cols[0].1, cols[0].2, cols[1].0, cols[1].1, cols[1].2
         );
-        ratios.push(ours / cols[0].0.min(cols[1].0));
+        ratios.push(ours.0 / cols[0].0.min(cols[1].0));
     }
-    eprintln!("ours / better peer ATE: {ratios:?}");
-    assert!(ratios.iter().all(|r| r.is_finite() && *r < 1.0), "a peer beat us: {ratios:?}");
+    eprintln!("ours / better peer ATE: {ratios:.4?}");
+    assert!(ratios.iter().all(|r| r.is_finite() && *r <= 1.0 / 3.0), "not a third of the better peer: {ratios:?}");
 }

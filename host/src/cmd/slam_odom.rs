@@ -1,4 +1,5 @@
-//! `humanoid slam odom`: the LiDAR-inertial odometry over a recording. Reads `/lidar/points`, `/imu/data`,
+//! `humanoid slam odom`: the LiDAR-inertial odometry over a recording. Reads the full LiDAR frames (`/livox/lidar`
+//! of a `humanoid run` log, whose `/lidar/points` is downsampled; else `/lidar/points`), `/imu/data`,
 //! `/tf_static` (the LiDAR and IMU mounts; the robot model otherwise) and, when present, `/ground_truth/odom`; writes
 //! `T_world_base` at each LiDAR frame's end as TUM, optionally `/odom` and `/tf` into an MCAP log and a per-frame
 //! timing CSV, and prints a summary (JSON with `--json`) with ATE/RPE against the ground truth.
@@ -19,7 +20,6 @@ use serde_json::json;
 use slam::eval::traj;
 use slam::lio::{Extrinsics, Lio, LioConfig, LioError};
 
-const TOPIC_LIDAR: &str = "/lidar/points";
 const TOPIC_IMU: &str = "/imu/data";
 const TOPIC_TF_STATIC: &str = "/tf_static";
 const TOPIC_TRUTH: &str = "/ground_truth/odom";
@@ -83,10 +83,10 @@ fn load_config(args: &OdomArgs) -> Result<LioConfig> {
 pub fn run(args: &OdomArgs) -> Result<()> {
     let cfg = load_config(args)?;
     let summary = McapSummary::read(&args.bag).with_context(|| format!("--bag {}", args.bag.display()))?;
-    let n_lidar = summary.topic(TOPIC_LIDAR).map_or(0, |t| t.message_count);
-    if n_lidar == 0 {
-        bail!("{}: no {TOPIC_LIDAR} messages", args.bag.display());
-    }
+    let Some(lidar_topic) = crate::runtime::sensors::full_lidar_topic(&summary) else {
+        bail!("{}: no LiDAR frames on /livox/lidar or /lidar/points", args.bag.display());
+    };
+    let n_lidar = summary.topic(lidar_topic).map_or(0, |t| t.message_count);
     if summary.topic(TOPIC_IMU).is_none_or(|t| t.message_count == 0) {
         bail!("{}: no {TOPIC_IMU} messages", args.bag.display());
     }
@@ -137,7 +137,7 @@ pub fn run(args: &OdomArgs) -> Result<()> {
                 let o: nav_msgs::Odometry = msg.decode()?;
                 truth.push(msgs::convert::stamp_of(&o.header), msgs::convert::pose_from_ros(&o.pose.pose));
             }
-            TOPIC_IMU | TOPIC_LIDAR => {
+            t if t == TOPIC_IMU || t == lidar_topic => {
                 if lio.is_none() {
                     let ext = match (t_base_imu, t_base_lidar) {
                         (Some(i), Some(l)) => Extrinsics { t_base_imu: i, t_base_lidar: l },
@@ -167,7 +167,7 @@ pub fn run(args: &OdomArgs) -> Result<()> {
                     Ok(Ok(f)) => f,
                     Ok(Err(e)) | Err(e) => {
                         let reason = format!("undecodable PointCloud2: {e}");
-                        tracing::warn!("{TOPIC_LIDAR} message {}: {reason}", msg.sequence);
+                        tracing::warn!("{lidar_topic} message {}: {reason}", msg.sequence);
                         skipped.push(json!({ "log_time": msg.log_time.to_string(), "reason": reason }));
                         *skip_reasons.entry("undecodable".into()).or_default() += 1;
                         continue;

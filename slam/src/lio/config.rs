@@ -52,13 +52,18 @@ pub struct LioConfig {
     pub nis_block_size: usize,
     /// Process-noise inflation: Q is scaled up by at most this factor when the update's uncertainty is high.
     pub q_inflation_max: f64,
-    /// Eigenvalue of the pose information (normalised by the largest) below which a direction is degenerate.
-    pub degeneracy_ratio: f64,
+    /// Degeneracy (LOAM/FAST-LIO style, on the translation block of the LiDAR information Λ): a direction v is
+    /// degenerate when it holds less than `degeneracy_share` of the matched points' information (λ_v / Σ 1/R_eff,
+    /// the weighted mean of (n·v)², independent of the point count) and the LiDAR alone would fix the position
+    /// along it worse than `degeneracy_min_std_m` (λ_v^−½): few plane normals constrain it, and not enough points.
+    pub degeneracy_share: f64,
+    pub degeneracy_min_std_m: f64,
     /// Share of the LiDAR information kept along a degenerate translation direction (0 = left to the IMU alone).
     pub degenerate_info_scale: f64,
     /// Largest gap (s) between the last IMU sample and a LiDAR frame's end: beyond it the frame is skipped.
     pub max_imu_gap_s: f64,
-    /// Initial standard deviations: accelerometer bias (m/s²) and gravity (m/s²).
+    /// Initial standard deviations: accelerometer bias (m/s²) and gravity across its direction (m/s²; gravity
+    /// lives on a sphere whose radius is the still period's mean specific force, so this is an angle σ/|g|).
     pub init_accel_bias_std: f64,
     pub init_gravity_std: f64,
     /// Fewer usable points than this: the frame is skipped.
@@ -93,7 +98,8 @@ impl Default for LioConfig {
             nis_gate_probability: 0.999,
             nis_block_size: 16,
             q_inflation_max: 4.0,
-            degeneracy_ratio: 0.03,
+            degeneracy_share: 0.002,
+            degeneracy_min_std_m: 0.005,
             degenerate_info_scale: 0.3,
             max_imu_gap_s: 0.2,
             init_accel_bias_std: 0.05,
@@ -154,7 +160,8 @@ impl LioConfig {
         let nonneg = [
             ("meas_std_per_m", self.meas_std_per_m),
             ("plane_quality_weight", self.plane_quality_weight),
-            ("degeneracy_ratio", self.degeneracy_ratio),
+            ("degeneracy_share", self.degeneracy_share),
+            ("degeneracy_min_std_m", self.degeneracy_min_std_m),
         ];
         for (k, v) in nonneg {
             if !(v.is_finite() && v >= 0.0) {

@@ -38,17 +38,51 @@ pub fn pack(ix: i64, iy: i64, iz: i64) -> u64 {
     (((ix & M) as u64) << 42) | (((iy & M) as u64) << 21) | ((iz & M) as u64)
 }
 
-/// A map cell: the running mean of its points (kept as the mean so that queries do not divide).
-#[derive(Debug, Clone, Copy)]
+/// `floor(v)` as an integer without the libm call (baseline x86-64 has no rounding instruction; this runs
+/// several times a point). Saturates like `as` for values beyond the i64 range; callers pass finite values.
+#[inline]
+pub fn floor_i64(v: f64) -> i64 {
+    let i = v as i64;
+    i - i64::from((i as f64) > v)
+}
+
+/// The voxel key of a point for a voxel size given by its inverse.
+#[inline]
+pub fn key_of(p: &Vector3<f64>, inv: f64) -> u64 {
+    pack(floor_i64(p.x * inv), floor_i64(p.y * inv), floor_i64(p.z * inv))
+}
+
+/// Cells a block edge (a power of two): the map stores 4 × 4 × 4 cells a hash entry, so that the 27 cells around
+/// a point are found with 1–8 hash lookups (3.4 on average) instead of 27, in memory that sits together.
+const BLOCK_SHIFT: i64 = 2;
+const BLOCK: i64 = 1 << BLOCK_SHIFT;
+const BLOCK_MASK: i64 = BLOCK - 1;
+const BLOCK_CELLS: usize = (BLOCK * BLOCK * BLOCK) as usize;
+
+/// A map cell: the running mean of its points (kept as the mean so that queries do not divide); `n == 0` is empty.
+/// f32 keeps a block in 1 KiB (world coordinates within the local region: µm resolution).
+#[derive(Debug, Clone, Copy, Default)]
 struct Cell {
-    mean: Vector3<f64>,
+    mean: [f32; 3],
     n: u32,
 }
 
 impl Cell {
+    #[inline]
     fn mean(&self) -> Vector3<f64> {
-        self.mean
+        Vector3::new(f64::from(self.mean[0]), f64::from(self.mean[1]), f64::from(self.mean[2]))
     }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    cells: [Cell; BLOCK_CELLS],
+    used: u32,
+}
+
+#[inline]
+fn slot(x: i64, y: i64, z: i64) -> usize {
+    (((x & BLOCK_MASK) << (2 * BLOCK_SHIFT)) | ((y & BLOCK_MASK) << BLOCK_SHIFT) | (z & BLOCK_MASK)) as usize
 }
 
 /// Smallest ratio of the middle to the largest scatter eigenvalue for a plane (below: a line).
@@ -72,82 +106,120 @@ pub struct VoxelMap {
     voxel: f64,
     inv: f64,
     cap: u32,
-    cells: KeyMap<Cell>,
+    blocks: KeyMap<Box<Block>>,
+    cells: usize,
 }
 
 impl VoxelMap {
     pub fn new(voxel: f64, cap: usize) -> VoxelMap {
-        VoxelMap { voxel, inv: 1.0 / voxel, cap: cap.max(1) as u32, cells: KeyMap::default() }
+        VoxelMap { voxel, inv: 1.0 / voxel, cap: cap.max(1) as u32, blocks: KeyMap::default(), cells: 0 }
     }
 
+    /// Occupied cells.
     pub fn len(&self) -> usize {
-        self.cells.len()
+        self.cells
     }
 
     pub fn is_empty(&self) -> bool {
-        self.cells.is_empty()
+        self.cells == 0
     }
 
-    fn coords(&self, p: &Vector3<f64>) -> (i64, i64, i64) {
-        ((p.x * self.inv).floor() as i64, (p.y * self.inv).floor() as i64, (p.z * self.inv).floor() as i64)
+    pub fn coords(&self, p: &Vector3<f64>) -> (i64, i64, i64) {
+        (floor_i64(p.x * self.inv), floor_i64(p.y * self.inv), floor_i64(p.z * self.inv))
     }
 
-    /// Adds world points to their cells' means (cells at the cap are left as they are).
-    pub fn insert(&mut self, points: impl IntoIterator<Item = Vector3<f64>>) {
-        for p in points {
-            let (x, y, z) = self.coords(&p);
-            let c = self.cells.entry(pack(x, y, z)).or_insert(Cell { mean: Vector3::zeros(), n: 0 });
-            if c.n < self.cap {
-                c.n += 1;
-                c.mean += (p - c.mean) / f64::from(c.n);
+    /// The means of the (up to 27) cells around cell `(x, y, z)`, appended to `out`: every point in that cell
+    /// searches the same cells, so a frame gathers them once a cell, not once a point; a block is looked up once.
+    pub fn gather(&self, (x, y, z): (i64, i64, i64), out: &mut Vec<Vector3<f64>>) {
+        for bx in (x - 1) >> BLOCK_SHIFT..=(x + 1) >> BLOCK_SHIFT {
+            let xs = (x - 1).max(bx << BLOCK_SHIFT)..=(x + 1).min((bx << BLOCK_SHIFT) + BLOCK_MASK);
+            for by in (y - 1) >> BLOCK_SHIFT..=(y + 1) >> BLOCK_SHIFT {
+                let ys = (y - 1).max(by << BLOCK_SHIFT)..=(y + 1).min((by << BLOCK_SHIFT) + BLOCK_MASK);
+                for bz in (z - 1) >> BLOCK_SHIFT..=(z + 1) >> BLOCK_SHIFT {
+                    let Some(b) = self.blocks.get(&pack(bx, by, bz)) else { continue };
+                    let zs = (z - 1).max(bz << BLOCK_SHIFT)..=(z + 1).min((bz << BLOCK_SHIFT) + BLOCK_MASK);
+                    for cx in xs.clone() {
+                        for cy in ys.clone() {
+                            for cz in zs.clone() {
+                                let c = &b.cells[slot(cx, cy, cz)];
+                                if c.n > 0 {
+                                    out.push(c.mean());
+                                }
+                            }
+                        }
+                    }
+                }
             }
         }
     }
 
-    /// Drops the cells whose centre is farther than `radius` from `center`.
+    /// Adds world points to their cells' means (cells at the cap are left as they are).
+    pub fn insert(&mut self, points: impl IntoIterator<Item = Vector3<f64>>) {
+        let (inv, cap) = (self.inv, self.cap);
+        let blocks = &mut self.blocks;
+        let mut added = 0;
+        let mut cur: Option<(u64, &mut Block)> = None;
+        for p in points {
+            let (x, y, z) = (floor_i64(p.x * inv), floor_i64(p.y * inv), floor_i64(p.z * inv));
+            let key = pack(x >> BLOCK_SHIFT, y >> BLOCK_SHIFT, z >> BLOCK_SHIFT);
+            // Consecutive points of a scan mostly fall into the same block: skip the lookup then.
+            if cur.as_ref().map(|c| c.0) != Some(key) {
+                let b = blocks
+                    .entry(key)
+                    .or_insert_with(|| Box::new(Block { cells: [Cell::default(); BLOCK_CELLS], used: 0 }));
+                cur = Some((key, b.as_mut()));
+            }
+            let Some((_, b)) = cur.as_mut() else { continue };
+            let c = &mut b.cells[slot(x, y, z)];
+            if c.n == 0 {
+                b.used += 1;
+                added += 1;
+            }
+            if c.n < cap {
+                c.n += 1;
+                let k = 1.0 / c.n as f32;
+                for a in 0..3 {
+                    c.mean[a] += (p[a] as f32 - c.mean[a]) * k;
+                }
+            }
+        }
+        self.cells += added;
+    }
+
+    /// Drops the cells whose mean is farther than `radius` from `center`.
     pub fn retain_near(&mut self, center: &Vector3<f64>, radius: f64) {
         let r2 = radius * radius;
-        self.cells.retain(|_, c| (c.mean() - center).norm_squared() <= r2);
+        let mut removed = 0;
+        self.blocks.retain(|_, b| {
+            for c in b.cells.iter_mut().filter(|c| c.n > 0) {
+                if (c.mean() - center).norm_squared() > r2 {
+                    *c = Cell::default();
+                    b.used -= 1;
+                    removed += 1;
+                }
+            }
+            b.used > 0
+        });
+        self.cells -= removed;
     }
 
     /// All cell means within `radius` of `center`.
     pub fn points_near(&self, center: &Vector3<f64>, radius: f64) -> Vec<Point3<f32>> {
         let r2 = radius * radius;
-        self.cells
+        self.blocks
             .values()
-            .map(Cell::mean)
-            .filter(|m| (m - center).norm_squared() <= r2)
-            .map(|m| Point3::new(m.x as f32, m.y as f32, m.z as f32))
+            .flat_map(|b| b.cells.iter())
+            .filter(|c| c.n > 0 && (c.mean() - center).norm_squared() <= r2)
+            .map(|c| Point3::new(c.mean[0], c.mean[1], c.mean[2]))
             .collect()
     }
 
     /// Up to `k` nearest cell means within `max_dist` of `p`, searched in the 27 cells around it, nearest first.
     /// Writes into `out` (cleared) and returns how many were found.
     pub fn knn(&self, p: &Vector3<f64>, k: usize, max_dist: f64, out: &mut Vec<(f64, Vector3<f64>)>) -> usize {
-        out.clear();
-        let (x, y, z) = self.coords(p);
-        let max2 = max_dist * max_dist;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(c) = self.cells.get(&pack(x + dx, y + dy, z + dz)) else { continue };
-                    let m = c.mean;
-                    let d2 = (m - p).norm_squared();
-                    if d2 > max2 {
-                        continue;
-                    }
-                    if out.len() == k && d2 >= out[k - 1].0 {
-                        continue;
-                    }
-                    let at = out.partition_point(|e| e.0 <= d2);
-                    if out.len() == k {
-                        out.pop();
-                    }
-                    out.insert(at, (d2, m));
-                }
-            }
-        }
-        out.len()
+        let mut cands = Vec::with_capacity(27);
+        self.gather(self.coords(p), &mut cands);
+        knn_among(&cands, p, k, max_dist, out)
     }
 
     /// The plane through the `k` nearest map points around `p`, if they are at least `min_pts` and all lie within
@@ -159,32 +231,93 @@ impl VoxelMap {
         min_pts: usize,
         max_dist: f64,
         fit_threshold: f64,
-        scratch: &mut Vec<(f64, Vector3<f64>)>,
     ) -> Option<Plane> {
-        if self.knn(p, k, max_dist, scratch) < min_pts {
-            return None;
-        }
-        let plane = fit_plane(scratch.iter().map(|e| &e.1))?;
-        // A line of points (a rosette petal of a sparse map) has no defined normal: demand a 2-D spread.
-        if plane.eig[1] < MIN_PLANARITY * plane.eig[2] {
-            return None;
-        }
-        let mut ss = 0.0;
-        for (_, q) in scratch.iter() {
-            let e = plane.normal.dot(q) + plane.d;
-            if e.abs() > fit_threshold {
-                return None;
-            }
-            ss += e * e;
-        }
-        let n = scratch.len() as f64;
-        let spread = scratch.iter().map(|e| e.0.sqrt()).sum::<f64>() / n;
-        Some(Plane { rms: (ss / n).sqrt(), spread, ..plane })
+        let mut cands = Vec::with_capacity(27);
+        self.gather(self.coords(p), &mut cands);
+        plane_among(&cands, p, k, min_pts, max_dist, fit_threshold)
     }
 
     pub fn voxel(&self) -> f64 {
         self.voxel
     }
+}
+
+/// Up to `k` of `cands` nearest to `p` within `max_dist`, nearest first, into `out` (cleared); returns the count.
+pub fn knn_among(
+    cands: &[Vector3<f64>],
+    p: &Vector3<f64>,
+    k: usize,
+    max_dist: f64,
+    out: &mut Vec<(f64, Vector3<f64>)>,
+) -> usize {
+    out.clear();
+    if k == 0 {
+        return 0;
+    }
+    let max2 = max_dist * max_dist;
+    for m in cands {
+        let d2 = (m - p).norm_squared();
+        if d2 > max2 || (out.len() == k && d2 >= out[k - 1].0) {
+            continue;
+        }
+        let at = out.partition_point(|e| e.0 <= d2);
+        if out.len() == k {
+            out.pop();
+        }
+        out.insert(at, (d2, *m));
+    }
+    out.len()
+}
+
+/// The plane through the `k` of `cands` nearest to `p` (see [`VoxelMap::plane_near`]). Works on the stack: the
+/// candidates are at most the 27 cells around a point, and this runs once a point and iteration.
+pub fn plane_among(
+    cands: &[Vector3<f64>],
+    p: &Vector3<f64>,
+    k: usize,
+    min_pts: usize,
+    max_dist: f64,
+    fit_threshold: f64,
+) -> Option<Plane> {
+    let max2 = max_dist * max_dist;
+    // The k nearest, kept sorted by insertion (k ≤ 27 is small: cheaper than a selection over all candidates).
+    let k = k.clamp(1, 27);
+    let mut near = [(0.0f64, 0u8); 27];
+    let mut n = 0;
+    for (j, m) in cands.iter().enumerate().take(27) {
+        let d2 = (m - p).norm_squared();
+        if d2 > max2 || (n == k && d2 >= near[n - 1].0) {
+            continue;
+        }
+        let mut at = n.min(k - 1);
+        while at > 0 && near[at - 1].0 > d2 {
+            near[at] = near[at - 1];
+            at -= 1;
+        }
+        near[at] = (d2, j as u8);
+        n = (n + 1).min(k);
+    }
+    if n < min_pts.max(3) {
+        return None;
+    }
+    let sel = &near[..n];
+    let plane = fit_plane(sel.iter().map(|e| &cands[usize::from(e.1)]))?;
+    // A line of points (a rosette petal of a sparse map) has no defined normal: demand a 2-D spread.
+    if plane.eig[1] < MIN_PLANARITY * plane.eig[2] {
+        return None;
+    }
+    let mut ss = 0.0;
+    let mut spread = 0.0;
+    for (d2, j) in sel {
+        let e = plane.normal.dot(&cands[usize::from(*j)]) + plane.d;
+        if e.abs() > fit_threshold {
+            return None;
+        }
+        ss += e * e;
+        spread += d2.sqrt();
+    }
+    let nf = n as f64;
+    Some(Plane { rms: (ss / nf).sqrt(), spread: spread / nf, ..plane })
 }
 
 /// Least-squares plane (PCA: the normal is the eigenvector of the smallest eigenvalue of the scatter matrix).
@@ -261,6 +394,44 @@ mod tests {
     }
 
     #[test]
+    fn blocked_cells_match_a_brute_force_neighbourhood() {
+        // Points on both sides of zero (negative block coordinates) and across block edges.
+        let mut pts = Vec::new();
+        let mut s = 12345u64;
+        let mut rnd = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..3000 {
+            pts.push(Vector3::new(rnd() * 2.4 - 1.2, rnd() * 2.4 - 1.2, rnd() * 1.2 - 0.6));
+        }
+        let mut map = VoxelMap::new(0.15, 3);
+        map.insert(pts.iter().copied());
+        // Every occupied cell once: the count is the number of distinct cells.
+        let mut keys: Vec<(i64, i64, i64)> = pts.iter().map(|p| map.coords(p)).collect();
+        keys.sort_unstable();
+        keys.dedup();
+        assert_eq!(map.len(), keys.len());
+        for q in pts.iter().step_by(37) {
+            let c = map.coords(q);
+            let mut got = Vec::new();
+            map.gather(c, &mut got);
+            let near: Vec<_> = keys
+                .iter()
+                .filter(|k| (k.0 - c.0).abs() <= 1 && (k.1 - c.1).abs() <= 1 && (k.2 - c.2).abs() <= 1)
+                .collect();
+            assert_eq!(got.len(), near.len(), "cell {c:?}");
+            for m in &got {
+                assert!(near.contains(&&map.coords(m)), "{m} not around {c:?}");
+            }
+        }
+        let before = map.len();
+        map.retain_near(&Vector3::zeros(), 0.5);
+        assert!(map.len() < before && !map.is_empty());
+        assert_eq!(map.points_near(&Vector3::zeros(), 10.0).len(), map.len());
+    }
+
+    #[test]
     fn finds_a_plane_and_refuses_a_corner() {
         let mut map = VoxelMap::new(0.1, 10);
         let mut pts = Vec::new();
@@ -270,8 +441,7 @@ mod tests {
             }
         }
         map.insert(pts);
-        let mut s = Vec::new();
-        let pl = map.plane_near(&Vector3::new(0.02, 0.03, 1.01), 5, 5, 1.0, 0.05, &mut s).expect("plane");
+        let pl = map.plane_near(&Vector3::new(0.02, 0.03, 1.01), 5, 5, 1.0, 0.05).expect("plane");
         assert!((pl.normal.z.abs() - 1.0).abs() < 1e-9);
         assert!((pl.normal.z + pl.d).abs() < 1e-9, "{pl:?}");
         // A corner: points on two perpendicular planes.
@@ -284,7 +454,7 @@ mod tests {
             }
         }
         corner.insert(c);
-        assert!(corner.plane_near(&Vector3::new(0.0, 0.2, 0.0), 8, 5, 1.0, 0.02, &mut s).is_none());
+        assert!(corner.plane_near(&Vector3::new(0.0, 0.2, 0.0), 8, 5, 1.0, 0.02).is_none());
         corner.retain_near(&Vector3::zeros(), 0.2);
         assert!(corner.len() < 10);
     }

@@ -58,6 +58,10 @@ pub struct FrameDiagnostics {
     pub nis_per_dof: f64,
     /// Ascending eigenvalues of the translation block of the LiDAR information (1/m²).
     pub info_eig_trans: [f64; 3],
+    /// Those eigenvalues over the total point weight: the share of the points' information along each direction.
+    pub info_share_trans: [f64; 3],
+    /// The least constrained translation direction (world), whether or not it counts as degenerate.
+    pub weakest_dir: [f64; 3],
     /// Weak translation directions (world frame) when degenerate.
     pub weak_dirs: Vec<[f64; 3]>,
     /// Process-noise scale used for this frame's propagation (≥ 1).
@@ -300,7 +304,10 @@ impl Lio {
         set(&mut cov, VEL, [1e-4; 3]);
         set(&mut cov, BG, [1e-6; 3]);
         set(&mut cov, BA, [self.cfg.init_accel_bias_std.powi(2); 3]);
-        set(&mut cov, GRAV, [self.cfg.init_gravity_std.powi(2); 3]);
+        // Gravity's direction: its σ in m/s² across the vector, as an angle.
+        let g_dir_var = (self.cfg.init_gravity_std / mean_a.norm()).powi(2);
+        cov[(GRAV, GRAV)] = g_dir_var;
+        cov[(GRAV + 1, GRAV + 1)] = g_dir_var;
         tracing::info!(
             gyro_bias = ?mean_w, gravity = mean_a.norm(), "initialized from a still period of {} s", self.cfg.init_duration_s
         );
@@ -426,7 +433,7 @@ impl Lio {
         let mut ds_pts = Vec::with_capacity(deskewed.len() / 2);
         let mut ds_rng = Vec::with_capacity(deskewed.len() / 2);
         for (q, r) in deskewed.iter().zip(&ranges) {
-            let key = map::pack((q.x * inv).floor() as i64, (q.y * inv).floor() as i64, (q.z * inv).floor() as i64);
+            let key = map::key_of(q, inv);
             if seen.insert(key, ()).is_none() {
                 ds_pts.push(*q);
                 ds_rng.push(*r);
@@ -453,6 +460,8 @@ impl Lio {
                     diag.iterations = rep.iterations;
                     diag.nis_per_dof = rep.nis_per_dof;
                     diag.info_eig_trans = [rep.info_eig_trans.x, rep.info_eig_trans.y, rep.info_eig_trans.z];
+                    diag.info_share_trans = [rep.info_share_trans.x, rep.info_share_trans.y, rep.info_share_trans.z];
+                    diag.weakest_dir = [rep.weakest_dir.x, rep.weakest_dir.y, rep.weakest_dir.z];
                     diag.weak_dirs = rep.weak_dirs.iter().map(|v| [v.x, v.y, v.z]).collect();
                     diag.updated = true;
                     diag.ms_associate = rep.ms_associate;

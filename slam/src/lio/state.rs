@@ -1,10 +1,12 @@
-//! The filter state on its manifold (SO(3) × R¹⁵) and IMU propagation (paper Eq. 13–15) with the error-state
-//! transition and process noise, as in FAST-LIO2's IKFoM formulation with gravity kept as a free 3-vector.
+//! The filter state on its manifold (SO(3) × R¹² × S²) and IMU propagation (paper Eq. 13–15) with the error-state
+//! transition and process noise, as in FAST-LIO2's IKFoM formulation: gravity keeps the magnitude measured at the
+//! initialization and only its direction is estimated (a 2-DOF error on the sphere), so that the accelerometer
+//! bias along gravity is not traded against a gravity magnitude.
 
-use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix3x2, SMatrix, SVector, Unit, UnitQuaternion, Vector2, Vector3};
 
-/// Error-state dimension: δθ, δp, δv, δb_g, δb_a, δg.
-pub const DIM: usize = 18;
+/// Error-state dimension: δθ, δp, δv, δb_g, δb_a (3 each), δg (2: a rotation of gravity in its tangent plane).
+pub const DIM: usize = 17;
 pub const ROT: usize = 0;
 pub const POS: usize = 3;
 pub const VEL: usize = 6;
@@ -34,6 +36,30 @@ fn seg(dx: &ErrVec, i: usize) -> Vector3<f64> {
     Vector3::new(dx[i], dx[i + 1], dx[i + 2])
 }
 
+/// An orthonormal basis of the plane perpendicular to `g` (the tangent space of gravity's sphere): the 2-DOF
+/// error δ rotates gravity about the axis `B δ`. Built from the world axis least aligned with `g`, so that it is
+/// continuous near the gravity direction the filter works at.
+pub fn s2_basis(g: &Vector3<f64>) -> Matrix3x2<f64> {
+    let n = g.try_normalize(1e-12).unwrap_or(-Vector3::z());
+    let e = if n.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+    let b1 = n.cross(&e).normalize();
+    let b2 = n.cross(&b1);
+    Matrix3x2::from_columns(&[b1, b2])
+}
+
+/// `g ⊞ δ`: gravity rotated about `B(g) δ` (same magnitude).
+fn s2_plus(g: &Vector3<f64>, d: &Vector2<f64>) -> Vector3<f64> {
+    UnitQuaternion::from_scaled_axis(s2_basis(g) * d) * g
+}
+
+/// `a ⊟ b` on the sphere: the tangent coordinates at `b` of the smallest rotation taking `b` to `a`.
+fn s2_minus(a: &Vector3<f64>, b: &Vector3<f64>) -> Vector2<f64> {
+    let axis = b.cross(a);
+    let angle = axis.norm().atan2(b.dot(a));
+    let rot = Unit::try_new(axis, 1e-15).map_or(Vector3::zeros(), |u| u.into_inner() * angle);
+    s2_basis(b).transpose() * rot
+}
+
 impl State {
     /// `x ⊞ δx` (rotation perturbed on the right: `R · Exp(δθ)`).
     pub fn boxplus(&self, dx: &ErrVec) -> State {
@@ -43,7 +69,7 @@ impl State {
             vel: self.vel + seg(dx, VEL),
             bg: self.bg + seg(dx, BG),
             ba: self.ba + seg(dx, BA),
-            grav: self.grav + seg(dx, GRAV),
+            grav: s2_plus(&self.grav, &Vector2::new(dx[GRAV], dx[GRAV + 1])),
         }
     }
 
@@ -56,11 +82,11 @@ impl State {
             (VEL, self.vel - other.vel),
             (BG, self.bg - other.bg),
             (BA, self.ba - other.ba),
-            (GRAV, self.grav - other.grav),
         ];
         for (i, v) in parts {
             dx.fixed_rows_mut::<3>(i).copy_from(&v);
         }
+        dx.fixed_rows_mut::<2>(GRAV).copy_from(&s2_minus(&self.grav, &other.grav));
         dx
     }
 
@@ -108,7 +134,8 @@ pub fn propagate(
     f.fixed_view_mut::<3, 3>(POS, VEL).copy_from(&(Matrix3::identity() * dt));
     f.fixed_view_mut::<3, 3>(VEL, ROT).copy_from(&f_v_th);
     f.fixed_view_mut::<3, 3>(VEL, BA).copy_from(&f_v_ba);
-    f.fixed_view_mut::<3, 3>(VEL, GRAV).copy_from(&(Matrix3::identity() * dt));
+    // v += g dt with g = Exp(B δ) ĝ: ∂g/∂δ = −[ĝ]× B.
+    f.fixed_view_mut::<3, 2>(VEL, GRAV).copy_from(&(-skew(&x.grav) * s2_basis(&x.grav) * dt));
     // Only rows 0..9 of F differ from the identity.
     let fp = f.fixed_view::<9, DIM>(0, 0) * *cov; // 9×18: rows 0..9 of F·P
     let mut out = *cov;
@@ -153,6 +180,21 @@ mod tests {
         }
         let y = x.boxplus(&dx);
         assert!((y.boxminus(&x) - dx).norm() < 1e-12);
+    }
+
+    #[test]
+    fn gravity_moves_on_its_sphere() {
+        let x = state();
+        let mut dx = ErrVec::zeros();
+        dx[GRAV] = 0.02;
+        dx[GRAV + 1] = -0.01;
+        let y = x.boxplus(&dx);
+        assert!((y.grav.norm() - x.grav.norm()).abs() < 1e-12);
+        let angle = y.grav.angle(&x.grav);
+        assert!((angle - (0.02f64.hypot(0.01))).abs() < 1e-12, "{angle}");
+        let b = s2_basis(&x.grav);
+        assert!((b.transpose() * b - nalgebra::Matrix2::identity()).norm() < 1e-12);
+        assert!((b.transpose() * x.grav).norm() < 1e-12);
     }
 
     #[test]

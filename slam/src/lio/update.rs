@@ -6,7 +6,7 @@
 use nalgebra::{Cholesky, DMatrix, DVector, Matrix3, Matrix6, SymmetricEigen, Vector3, Vector6};
 
 use super::config::LioConfig;
-use super::map::VoxelMap;
+use super::map::{KeyMap, VoxelMap, pack, plane_among};
 use super::state::{Cov, DIM, ErrVec, POS, ROT, State};
 
 /// What the update did.
@@ -25,6 +25,11 @@ pub struct UpdateReport {
     /// Eigenvalues (ascending) of the translation and rotation blocks of the LiDAR information.
     pub info_eig_trans: Vector3<f64>,
     pub info_eig_rot: Vector3<f64>,
+    /// The translation eigenvalues over the total point weight Σ 1/R_eff: the weighted mean of (n·v)² over the
+    /// matched points, the share of the points' information along each eigenvector (0…1, sums to 1).
+    pub info_share_trans: Vector3<f64>,
+    /// The eigenvector of the smallest translation eigenvalue (world).
+    pub weakest_dir: Vector3<f64>,
     pub degenerate: bool,
     /// Weak translation directions (world frame) that were left to the IMU.
     pub weak_dirs: Vec<Vector3<f64>>,
@@ -112,7 +117,6 @@ pub fn iterated_update(
     let mut x = prior.clone();
     let mut excluded = vec![false; pts.len()];
     let mut planes: Vec<Option<(Vector3<f64>, f64, f64)>> = vec![None; pts.len()];
-    let mut scratch = Vec::with_capacity(cfg.plane_neighbors);
     let mut report = None;
     let (mut rejected_points, mut rejected_blocks, mut nis_sum, mut nis_n) = (0usize, 0usize, 0.0, 0usize);
     let mut matched = 0;
@@ -123,21 +127,32 @@ pub fn iterated_update(
         if it < REASSOCIATE_ITERS {
             let t0 = std::time::Instant::now();
             matched = 0;
+            // The points of one map cell search the same 27 cells: gather their means once a cell (the hash
+            // lookups, cache misses in a large map, were most of the association time).
+            let mut cell_cands: KeyMap<(u32, u32)> = KeyMap::default();
+            cell_cands.reserve(pts.len());
+            let mut arena: Vec<Vector3<f64>> = Vec::with_capacity(pts.len() * 8);
             for (i, p) in pts.iter().enumerate() {
                 if excluded[i] {
                     continue;
                 }
                 let w = r * p + x.pos;
-                planes[i] = map
-                    .plane_near(
-                        &w,
-                        cfg.plane_neighbors,
-                        cfg.plane_neighbors.clamp(3, 5),
-                        cfg.plane_max_dist_m,
-                        cfg.plane_fit_threshold_m,
-                        &mut scratch,
-                    )
-                    .map(|pl| (pl.normal, pl.d, pl.rms));
+                let c = map.coords(&w);
+                let (start, len) = *cell_cands.entry(pack(c.0, c.1, c.2)).or_insert_with(|| {
+                    let start = arena.len();
+                    map.gather(c, &mut arena);
+                    (start as u32, (arena.len() - start) as u32)
+                });
+                let cands = &arena[start as usize..(start + len) as usize];
+                planes[i] = plane_among(
+                    cands,
+                    &w,
+                    cfg.plane_neighbors,
+                    cfg.plane_neighbors.clamp(3, 5),
+                    cfg.plane_max_dist_m,
+                    cfg.plane_fit_threshold_m,
+                )
+                .map(|pl| (pl.normal, pl.d, pl.rms));
                 matched += usize::from(planes[i].is_some());
             }
             ms_associate += t0.elapsed().as_secs_f64() * 1e3;
@@ -207,14 +222,15 @@ pub fn iterated_update(
         // Information form: Λ = Hᵀ R⁻¹ H (6×6, only the pose columns of H are non-zero), g = Hᵀ R⁻¹ z.
         let mut lam = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
+        let mut wsum = 0.0;
         for e in &res {
             let wgt = 1.0 / e.var;
             lam += e.h * e.h.transpose() * wgt;
             g += e.h * (e.z * wgt);
+            wsum += wgt;
         }
         lam = 0.5 * (lam + lam.transpose());
-        let (eig_t, eig_r, weak) = degeneracy(&lam, cfg.degeneracy_ratio);
-        // Translation only: a narrow-FOV LiDAR always has a weaker rotation about its axis; that is reported, not flagged.
+        let (eig_t, eig_r, weak, weakest, share) = degeneracy(&lam, wsum, cfg);
         let degenerate = !weak.is_empty();
         let weak_world: Vec<Vector3<f64>> = weak.clone();
         if !weak.is_empty() && cfg.degenerate_info_scale < 1.0 {
@@ -258,6 +274,8 @@ pub fn iterated_update(
             nis_per_dof: if nis_n > 0 { nis_sum / nis_n as f64 } else { 0.0 },
             info_eig_trans: eig_t,
             info_eig_rot: eig_r,
+            info_share_trans: share,
+            weakest_dir: weakest,
             degenerate,
             weak_dirs: weak_world,
             ms_associate,
@@ -270,9 +288,13 @@ pub fn iterated_update(
     report
 }
 
-/// Eigenvalues (ascending) of the translation and rotation blocks of Λ, and the translation eigenvectors whose
-/// eigenvalue is below `ratio` × the largest.
-fn degeneracy(lam: &Matrix6<f64>, ratio: f64) -> (Vector3<f64>, Vector3<f64>, Vec<Vector3<f64>>) {
+/// What [`degeneracy`] finds: the ascending eigenvalues of the translation and rotation blocks of Λ, the
+/// degenerate translation directions, the weakest one, and the eigenvalues' shares of the point weight.
+type Degeneracy = (Vector3<f64>, Vector3<f64>, Vec<Vector3<f64>>, Vector3<f64>, Vector3<f64>);
+
+/// Degeneracy of the translation (see [`LioConfig::degeneracy_share`]): `wsum` is Σ 1/R_eff of the points in Λ.
+/// Translation only: a narrow-FOV LiDAR always has a weaker rotation about its axis; that is reported, not flagged.
+fn degeneracy(lam: &Matrix6<f64>, wsum: f64, cfg: &LioConfig) -> Degeneracy {
     let sorted = |m: Matrix3<f64>| {
         let e = SymmetricEigen::new(m);
         let mut idx = [0usize, 1, 2];
@@ -283,8 +305,10 @@ fn degeneracy(lam: &Matrix6<f64>, ratio: f64) -> (Vector3<f64>, Vector3<f64>, Ve
     };
     let (et, vt) = sorted(lam.fixed_view::<3, 3>(3, 3).into_owned());
     let (er, _) = sorted(lam.fixed_view::<3, 3>(0, 0).into_owned());
-    let weak = (0..3).filter(|&i| et[i] < ratio * et.z).map(|i| vt[i]).collect();
-    (et, er, weak)
+    let share = et / wsum.max(f64::MIN_POSITIVE);
+    let min_info = cfg.degeneracy_min_std_m.powi(-2);
+    let weak = (0..3).filter(|&i| share[i] < cfg.degeneracy_share && et[i] < min_info).map(|i| vt[i]).collect();
+    (et, er, weak, vt[0], share)
 }
 
 #[cfg(test)]
@@ -309,14 +333,17 @@ mod convergence {
 
     /// Points on the inside of a 6 × 5 × 2.6 m box, seen from `origin`, on a dense spherical grid.
     fn box_points() -> Vec<Vector3<f64>> {
-        let (lo, hi) = (Vector3::new(-3.0, -2.5, -0.4), Vector3::new(3.0, 2.5, 2.2));
+        box_points_in(Vector3::new(-3.0, -2.5, -0.4), Vector3::new(3.0, 2.5, 2.2))
+    }
+
+    fn box_points_in(lo: Vector3<f64>, hi: Vector3<f64>) -> Vec<Vector3<f64>> {
         let mut out = Vec::new();
         for i in 0..120 {
             for j in 0..60 {
                 let az = i as f64 / 120.0 * std::f64::consts::TAU;
                 let el = (j as f64 / 60.0 - 0.5) * 2.8;
                 let d = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
-                let mut best = f64::INFINITY;
+                let mut best = 60.0; // the range limit: farther faces return nothing
                 for k in 0..3 {
                     for b in [lo[k], hi[k]] {
                         let t = b / d[k];
@@ -325,10 +352,42 @@ mod convergence {
                         }
                     }
                 }
-                out.push(d * best);
+                if best < 60.0 {
+                    out.push(d * best);
+                }
             }
         }
         out
+    }
+
+    #[test]
+    fn a_long_corridor_is_degenerate_along_its_axis_only() {
+        let cfg = LioConfig::default();
+        // Walls 2 m apart, floor and ceiling, the ends 300 m away (beyond the range).
+        let pts = box_points_in(Vector3::new(-300.0, -1.0, -0.4), Vector3::new(300.0, 1.0, 2.2));
+        let mut map = VoxelMap::new(cfg.map_voxel_m, cfg.map_points_per_voxel);
+        map.insert(pts.iter().copied());
+        let truth = State {
+            rot: UnitQuaternion::identity(),
+            pos: Vector3::zeros(),
+            vel: Vector3::zeros(),
+            bg: Vector3::zeros(),
+            ba: Vector3::zeros(),
+            grav: Vector3::new(0.0, 0.0, -9.81),
+        };
+        let prior = State { pos: Vector3::new(0.0, 0.01, -0.01), ..truth.clone() };
+        let mut cov = Cov::identity() * 1e-4;
+        for i in 0..6 {
+            cov[(i, i)] = 1e-3;
+        }
+        let ranges: Vec<f64> = pts.iter().map(|p| p.norm()).collect();
+        let rep = iterated_update(&prior, &cov, &pts, &ranges, &map, &cfg).expect("update");
+        assert!(rep.degenerate, "{:?}", rep.info_share_trans);
+        assert_eq!(rep.weak_dirs.len(), 1, "{:?}", rep.weak_dirs);
+        assert!(rep.weak_dirs[0].x.abs() > 0.99, "{}", rep.weak_dirs[0]);
+        // Across the corridor the walls fix the position.
+        let e = rep.state.pos - truth.pos;
+        assert!(e.y.abs() < 2e-3 && e.z.abs() < 2e-3, "{e}");
     }
 
     #[test]
