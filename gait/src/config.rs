@@ -137,6 +137,10 @@ pub struct GaitConfig {
     pub preview: PreviewConfig,
     pub baseline: BaselineConfig,
     pub limits: LimitsConfig,
+    /// Closed-loop additions (gyro feedback, servo lag feed-forward) for whoever runs the gait against a robot;
+    /// the generator itself ignores them. Optional: absent = off.
+    #[serde(default)]
+    pub balance: crate::balance::BalanceConfig,
 }
 
 impl Default for GaitConfig {
@@ -171,6 +175,7 @@ impl GaitConfig {
     /// Range checks of each value on its own; what needs the robot model (reach, servo speed, ZMP inside the feet) is
     /// checked when a [`crate::GaitGenerator`] is built.
     pub fn validate(&self) -> Result<(), GaitError> {
+        self.balance.validate()?;
         let w = &self.walk;
         if w.steps == 0 || w.steps > 1000 {
             return Err(GaitError::Invalid {

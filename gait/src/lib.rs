@@ -11,6 +11,7 @@
 //!
 //! Conventions: SI units, radians; positions in the walk's start frame on the floor (x forward, y left, z up).
 
+pub mod balance;
 mod config;
 mod error;
 mod generator;
@@ -18,6 +19,7 @@ mod online;
 mod plan;
 mod preview;
 
+pub use balance::{Balance, BalanceConfig, ServoLead};
 pub use config::{
     BaselineConfig, BodyConfig, DEFAULT_GAIT_TOML, GaitConfig, GaitKind, LimitsConfig, PreviewConfig, SwingProfile,
     WalkConfig,

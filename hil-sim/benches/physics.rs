@@ -53,10 +53,18 @@ fn one_second(c: &mut Criterion, name: &str, cfg: PhysicsConfig) {
 }
 
 fn bench(c: &mut Criterion) {
-    one_second(c, "physics: 1 s simulated, dt 1 ms", PhysicsConfig::default());
+    // The shipped world (config/physics.toml = PhysicsConfig::default()): 2 ms, 2 solver iterations, arms and head
+    // welded (16 dofs).
+    one_second(c, "physics: 1 s simulated, shipped (2 ms, 2 it, arms+head welded)", PhysicsConfig::default());
     let mut cfg = PhysicsConfig::default();
-    cfg.world.dt = 2e-3;
-    one_second(c, "physics: 1 s simulated, dt 2 ms", cfg);
+    cfg.world.weld.clear();
+    one_second(c, "physics: 1 s simulated, 2 ms, 2 it, all 18 joints (24 dofs)", cfg);
+    // The previous session's world, for comparison.
+    let mut cfg = PhysicsConfig::default();
+    cfg.world.weld.clear();
+    cfg.world.dt = 1e-3;
+    cfg.world.solver_iterations = 4;
+    one_second(c, "physics: 1 s simulated, 1 ms, 4 it, all 18 joints", cfg);
 }
 
 criterion_group! {

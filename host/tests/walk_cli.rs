@@ -153,9 +153,9 @@ fn f(v: &serde_json::Value, key: &str) -> f64 {
     v[key].as_f64().unwrap_or_else(|| panic!("{key} in {v}"))
 }
 
-/// Twenty steps of the default gait walk on the physics without falling and get somewhere (the plan's 0.6 m is not
-/// reached: the feet slip and the servos lag, see the README); the log has the IMU and the truth beside the walk's
-/// topics, and the command says where the log and the plot went.
+/// Twenty steps of the default gait (5.5 cm, gyro feedback on) walk on the physics without falling and cover the
+/// issue's 0.8 m (the plan is 1.1 m: the feet slip and the servos lag, see the README); the log has the IMU and the
+/// truth beside the walk's topics, and the command says where the log and the plot went.
 #[test]
 fn physics_walk_of_twenty_steps_covers_the_distance_without_falling() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -165,8 +165,9 @@ fn physics_walk_of_twenty_steps_covers_the_distance_without_falling() {
     let (v, err) = physics_walk(&["--steps", "20", "--mcap", mcap_s.as_str(), "--plot", plot_s.as_str()]);
     assert_eq!(v["fell"], false, "{v}");
     assert_eq!(v["steps"], 20, "{v}");
-    assert!(f(&v, "distance_m") >= 0.25, "{v}");
-    assert!(f(&v, "peak_tilt_deg") < 15.0, "{v}");
+    assert!(f(&v, "distance_m") >= 0.8, "{v}");
+    assert!(f(&v, "peak_tilt_deg") < 12.0, "{v}");
+    assert_eq!(v["balance"], true, "{v}");
     assert!(f(&v, "heading_drift_deg").abs() < 20.0, "{v}");
     assert!(f(&v, "max_servo_load") > 0.05 && f(&v, "max_servo_load") <= 1.0, "{v}");
     assert!(f(&v, "max_servo_temp_c") >= 25.0 && f(&v, "max_servo_temp_c") < 70.0, "{v}");
@@ -192,12 +193,31 @@ fn physics_walk_of_the_paper_baseline_is_reported() {
     }
 }
 
-/// A lateral shove on the torso mid-walk: the walker stays up.
+/// A lateral shove on the torso mid-walk (0.4 N·s to the left, 3 s in): the walker stays up.
 #[test]
 fn physics_walk_survives_a_lateral_push() {
-    let (v, _) = physics_walk(&["--steps", "10", "--push", "0.25@3"]);
+    let (v, _) = physics_walk(&["--steps", "10", "--push", "0.4@3"]);
     assert_eq!(v["pushed"], true, "{v}");
+    assert_eq!(v["balance"], true, "{v}");
     assert_eq!(v["fell"], false, "{v}");
+}
+
+/// The gyro feedback is what keeps gaits near the default up: 4.5 and 5 cm steps at 0.4 and 0.42 s periods walk 20
+/// steps with it (4 of 4 when tuned; at least 3 asserted) and fall without it (4 of 4; at most 1 asserted).
+#[test]
+fn physics_walk_gyro_feedback_keeps_nearby_gaits_up() {
+    let mut up = [0usize; 2];
+    for (i, balance) in ["on", "off"].into_iter().enumerate() {
+        for (length, period) in [("0.045", "0.4"), ("0.045", "0.42"), ("0.05", "0.4"), ("0.05", "0.42")] {
+            let args = ["--steps", "20", "--step-length", length, "--period", period, "--balance", balance];
+            let (v, _) = physics_walk(&args);
+            assert_eq!(v["balance"], balance == "on", "{v}");
+            if v["fell"] == false {
+                up[i] += 1;
+            }
+        }
+    }
+    assert!(up[0] >= 3 && up[1] <= 1, "walked 20 steps: {} of 4 with the feedback, {} of 4 without", up[0], up[1]);
 }
 
 /// A gait the checks let through but the body cannot follow (long steps, short period, low feet) falls, and the

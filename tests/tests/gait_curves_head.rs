@@ -111,7 +111,12 @@ fn turning_in_place_and_unreachable_curves_are_refused() {
     let e = GaitGenerator::new(&m, &c).expect_err("feet too far apart");
     assert!(e.to_string().contains("walk.step_length_left") && e.to_string().contains("apart"), "{e}");
     // The same keys from the TOML file.
-    let toml = gait::DEFAULT_GAIT_TOML.replace("step_length = 0.03 ", "step_length = 0.03\nstep_length_right = -0.03 ");
+    let toml: String = gait::DEFAULT_GAIT_TOML
+        .lines()
+        .map(|l| if l.starts_with("step_length = ") { "step_length = 0.03\nstep_length_right = -0.03\n" } else { l })
+        .flat_map(|l| [l, "\n"])
+        .collect();
+    assert!(toml.contains("step_length_right = -0.03"), "the default file has a `step_length = ` line");
     let e = GaitConfig::from_toml_str(&toml).expect_err("turn in place");
     assert!(e.to_string().contains("walk.step_length_right"), "{e}");
 }

@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use kinematics::Joint;
 use serde::{Deserialize, Serialize};
 
 use super::PhysicsError;
@@ -21,11 +22,50 @@ pub struct WorldConfig {
     pub pgs_iterations: usize,
     /// rapier's length unit [m]: the scale of its tolerances (allowed penetration ≈ 1e-3 × this).
     pub length_unit: f64,
+    /// Joints held rigid at their start angle (`"arms"`, `"head"` or joint names): a smaller multibody, much cheaper
+    /// to step (the mass matrix grows with dofs × links). Their servos still answer on the bus, on an unloaded rotor.
+    pub weld: Vec<String>,
+}
+
+impl WorldConfig {
+    /// The joints `weld` names; the error names the key and the unknown entry.
+    pub fn welded_joints(&self) -> Result<Vec<Joint>, (&'static str, String)> {
+        use Joint::*;
+        let mut out: Vec<Joint> = Vec::new();
+        for name in &self.weld {
+            let group: Vec<Joint> = match name.as_str() {
+                "arms" => vec![LShoulderPitch, LShoulderRoll, LElbow, RShoulderPitch, RShoulderRoll, RElbow],
+                "head" => vec![HeadPan, HeadTilt],
+                other => match Joint::from_name(other) {
+                    Some(j) => vec![j],
+                    None => {
+                        return Err((
+                            "world.weld",
+                            format!("`{other}` is neither \"arms\", \"head\" nor a joint name"),
+                        ));
+                    }
+                },
+            };
+            for j in group {
+                if !out.contains(&j) {
+                    out.push(j);
+                }
+            }
+        }
+        Ok(out)
+    }
 }
 
 impl Default for WorldConfig {
     fn default() -> Self {
-        WorldConfig { dt: 1e-3, gravity: 9.80665, solver_iterations: 1, pgs_iterations: 4, length_unit: 0.1 }
+        WorldConfig {
+            dt: 2e-3,
+            gravity: 9.80665,
+            solver_iterations: 2,
+            pgs_iterations: 4,
+            length_unit: 0.1,
+            weld: vec!["arms".into(), "head".into()],
+        }
     }
 }
 
@@ -131,6 +171,7 @@ impl PhysicsConfig {
         if !(1..=100).contains(&self.world.pgs_iterations) {
             return Err(("world.pgs_iterations", format!("{} is outside 1..=100", self.world.pgs_iterations)));
         }
+        self.world.welded_joints()?;
         range("contact.friction", self.contact.friction, 0.0, 5.0)?;
         range("contact.restitution", self.contact.restitution, 0.0, 1.0)?;
         range("fall.min_pelvis_height", self.fall.min_pelvis_height, 0.0, 1.0)?;

@@ -5,6 +5,9 @@
 //! [`kinematics::RobotModel`] (the masses, COM offsets, inertias, joint frames and axes of `config/robot.toml`; fixed
 //! links such as the torso merged into their parent): a free-floating pelvis, 18 revolute joints, each link's box as
 //! a collider (the feet are the 0.10 × 0.06 m plates), a floor with friction, and multibody self-contacts off.
+//! Joints named in `world.weld` (by default the arms and head) are fixed at their start angle instead — the mass
+//! matrix, the main cost of a step, shrinks from 24 to 16 dofs — and their servos run on their own unloaded rotor, so
+//! the bus still answers for all 18.
 //!
 //! **The servos drive the joints.** Each joint's [`VirtualServo`] runs its firmware once a physics step (the step is
 //! the servo's control period): slew-limited target, `duty = clip(P·0.166·error)`, `V = supply·duty`, and hands the
@@ -216,6 +219,8 @@ pub struct PhysicsRobot {
     imu_out: VecDeque<ImuSample>,
     push: Option<(GVec, u64)>,
     total_mass: f64,
+    /// The start posture: where the welded joints stay.
+    q_welded: JointVector,
 }
 
 impl std::fmt::Debug for PhysicsRobot {
@@ -283,13 +288,20 @@ impl PhysicsRobot {
         let n = bodies.len();
         let mut owner = vec![0usize; n];
         let mut t_owner_body = vec![Isometry3::identity(); n];
+        let welded = cfg.world.welded_joints().map_err(|(key, reason)| PhysicsError::Config {
+            path: "physics config".into(),
+            key: key.into(),
+            reason,
+        })?;
+        let is_welded = |m: Motion| matches!(m, Motion::Revolute(j) if welded.contains(&j));
         for (i, b) in bodies.iter().enumerate() {
             match (b.motion, b.parent) {
                 (Motion::Root, _) => owner[i] = i,
                 (_, Some(p)) if p < i => {
-                    if b.motion == Motion::Fixed {
+                    if b.motion == Motion::Fixed || is_welded(b.motion) {
+                        // A welded joint rides on its parent at its start angle (the FK pose keeps it exact).
                         owner[i] = owner[p];
-                        t_owner_body[i] = t_owner_body[p] * b.origin;
+                        t_owner_body[i] = poses.body(owner[p]).inverse() * poses.body(i);
                     } else {
                         owner[i] = i;
                     }
@@ -380,6 +392,24 @@ impl PhysicsRobot {
         let mut slots = Vec::new();
         let mut bus = SimBus::empty(bus_cfg.baud, bus_cfg.pacing);
         let code = servo_ctl::table::baud_code(bus_cfg.baud);
+        let setup = |servo: &mut VirtualServo| {
+            if let Some(us) = bus_cfg.return_delay_us {
+                servo.set_return_delay_raw((us / 2).min(254) as u8);
+            }
+            if let Some(code) = code {
+                servo.set_baud_code_raw(code);
+            }
+        };
+        // A welded joint's servo still answers on the bus: it drives its own rotor (no link load), from the start
+        // angle, so the gait's goals and reads work unchanged while the link stays put in the physics.
+        for &j in &welded {
+            let info = model.joint(j);
+            let mut p = params.clone();
+            p.initial_angle = info.zero_offset as f64 * RAD_PER_STEP + info.sign * q0[j];
+            let mut servo = VirtualServo::new(info.servo_id, p);
+            setup(&mut servo);
+            bus.add_servo(servo);
+        }
         for (j, child, parent, axis) in pending {
             let Some(link) = world.multibody_joints.rigid_body_link(child).map(|l| l.id) else { continue };
             let info = model.joint(j);
@@ -394,12 +424,7 @@ impl PhysicsRobot {
             }));
             let mut servo =
                 VirtualServo::with_joint(info.servo_id, params.clone(), Box::new(PhysicsJoint { cell: cell.clone() }));
-            if let Some(us) = bus_cfg.return_delay_us {
-                servo.set_return_delay_raw((us / 2).min(254) as u8);
-            }
-            if let Some(code) = code {
-                servo.set_baud_code_raw(code);
-            }
+            setup(&mut servo);
             bus.add_servo(servo);
             slots.push(JointSlot {
                 joint: j,
@@ -414,8 +439,10 @@ impl PhysicsRobot {
                 cell,
             });
         }
-        if slots.len() != kinematics::NUM_JOINTS {
-            return Err(PhysicsError::Model { reason: format!("{} of 18 joints became multibody links", slots.len()) });
+        if slots.len() + welded.len() != kinematics::NUM_JOINTS {
+            return Err(PhysicsError::Model {
+                reason: format!("{} of {} unwelded joints became multibody links", slots.len(), 18 - welded.len()),
+            });
         }
         {
             let PhysicsWorld { bodies: rbs, multibody_joints, .. } = &mut world;
@@ -473,6 +500,7 @@ impl PhysicsRobot {
             imu_out: VecDeque::new(),
             push: None,
             total_mass: model.total_mass(),
+            q_welded: q0,
         })
     }
 
@@ -694,9 +722,9 @@ impl PhysicsRobot {
         self.total_mass
     }
 
-    /// True joint angles (the multibody's coordinates), canonical order.
+    /// True joint angles (the multibody's coordinates; a welded joint reads its start angle), canonical order.
     pub fn joint_angles(&self) -> JointVector {
-        let mut q = JointVector::ZERO;
+        let mut q = self.q_welded;
         if let Some(mb) = self.world.multibody_joints.get_multibody(self.mb) {
             for s in &self.joints {
                 q[s.joint] = mb.link(s.link).map(|l| l.joint().coords()[3] as f64).unwrap_or(0.0);

@@ -79,3 +79,50 @@ fn stands_in_a_crouch() {
     assert!(!g.fallen());
     assert!((g.pelvis_height() - z0).abs() < 0.02);
 }
+
+#[test]
+fn weld_names_are_checked_and_welding_keeps_the_stand() {
+    let mut cfg = PhysicsConfig::default();
+    cfg.world.weld = vec!["arms".into(), "tail".into()];
+    let err = cfg.validate().expect_err("unknown weld name");
+    assert_eq!(err.0, "world.weld");
+    assert!(err.1.contains("tail"), "{}", err.1);
+    cfg.world.weld = vec!["arms".into(), "head".into(), "l_elbow".into()];
+    assert_eq!(cfg.world.welded_joints().expect("names").len(), 8);
+
+    // Welded and fully articulated robots, holding the same crouch for 1 s: the welded joints' servos still answer
+    // on the bus, their links stay at the start angle, and the pelvis ends at the same height.
+    let model = default_model().expect("model");
+    let mut q0 = crouch(0.4);
+    q0[Joint::LShoulderRoll] = 0.12;
+    q0[Joint::RShoulderRoll] = -0.12;
+    q0[Joint::HeadTilt] = 0.2;
+    let q0 = model.clamp_to_limits(&q0);
+    let bus_cfg = SimBusConfig { return_delay_us: Some(0), ..SimBusConfig::default() };
+    let mut heights = Vec::new();
+    for weld in [vec!["arms".to_string(), "head".to_string()], Vec::new()] {
+        let mut cfg = PhysicsConfig::default();
+        cfg.world.weld = weld.clone();
+        let r = PhysicsRobot::new(&model, &cfg, &bus_cfg, &ImuConfig::default(), &q0).expect("robot").shared();
+        let mut bus = Bus::new(PhysicsTransport::new(r.clone()), PhysicsTransport::bus_config());
+        for k in 1..=100 {
+            hold(&mut bus, &model, &q0);
+            lock(&r).advance_to(k * 10_000_000);
+        }
+        let g = lock(&r);
+        assert!(!g.fallen());
+        if !weld.is_empty() {
+            assert_eq!(g.joint_angles()[Joint::HeadTilt], q0[Joint::HeadTilt]);
+        }
+        let ids: Vec<u8> = Joint::ALL.iter().map(|j| model.joint(*j).servo_id).collect();
+        drop(g);
+        let states = bus.sync_read_state(&ids, StateFields::Motion).expect("read");
+        for (j, (id, s)) in Joint::ALL.iter().zip(states) {
+            let s = s.unwrap_or_else(|e| panic!("servo {id}: {e}"));
+            let q = model.steps_to_angle(*j, s.position as u16).expect("angle");
+            assert!((q - q0[*j]).abs() < 0.05, "{}: present {q} vs held {}", j.name(), q0[*j]);
+        }
+        heights.push(lock(&r).pelvis_height());
+    }
+    assert!((heights[0] - heights[1]).abs() < 1e-3, "welded {} vs articulated {}", heights[0], heights[1]);
+}

@@ -116,21 +116,25 @@ pub struct PhysicsArgs {
     /// Physics parameters (default: the shipped config/physics.toml).
     #[arg(long, requires = "physics")]
     pub physics_config: Option<PathBuf>,
-    /// IMU gyro feedback to the ankles and hips.
+    /// IMU gyro feedback to the ankles and hips (gains: the gait config's `[balance]`, or the flags below).
     #[arg(long, value_enum, default_value_t = OnOff::On, requires = "physics")]
     pub balance: OnOff,
-    /// Ankle-pitch correction per pitch rate [rad per rad/s].
-    #[arg(long, default_value_t = BALANCE_ANKLE_PITCH, allow_hyphen_values = true, requires = "physics")]
-    pub balance_ankle_pitch: f64,
-    /// Ankle-roll correction per roll rate [rad per rad/s].
-    #[arg(long, default_value_t = BALANCE_ANKLE_ROLL, allow_hyphen_values = true, requires = "physics")]
-    pub balance_ankle_roll: f64,
-    /// Hip-pitch correction per pitch rate [rad per rad/s].
-    #[arg(long, default_value_t = BALANCE_HIP_PITCH, allow_hyphen_values = true, requires = "physics")]
-    pub balance_hip_pitch: f64,
-    /// Hip-roll correction per roll rate [rad per rad/s].
-    #[arg(long, default_value_t = BALANCE_HIP_ROLL, allow_hyphen_values = true, requires = "physics")]
-    pub balance_hip_roll: f64,
+    /// Ankle-pitch correction per pitch rate [rad per rad/s] (default: `balance.ankle_pitch`).
+    #[arg(long, allow_hyphen_values = true, requires = "physics")]
+    pub balance_ankle_pitch: Option<f64>,
+    /// Ankle-roll correction per roll rate [rad per rad/s] (default: `balance.ankle_roll`).
+    #[arg(long, allow_hyphen_values = true, requires = "physics")]
+    pub balance_ankle_roll: Option<f64>,
+    /// Hip-pitch correction per pitch rate [rad per rad/s] (default: `balance.hip_pitch`).
+    #[arg(long, allow_hyphen_values = true, requires = "physics")]
+    pub balance_hip_pitch: Option<f64>,
+    /// Hip-roll correction per roll rate [rad per rad/s] (default: `balance.hip_roll`).
+    #[arg(long, allow_hyphen_values = true, requires = "physics")]
+    pub balance_hip_roll: Option<f64>,
+    /// Servo lag feed-forward [s]: the gait's targets are sent `lead × their rate` ahead (default:
+    /// `balance.servo_lead_s` of the gait config; 0 = off). Applies to every walk, not only the physics one.
+    #[arg(long)]
+    pub servo_lead: Option<f64>,
     /// A push on the torso during the walk: `IMPULSE@T` (lateral, +y = to the left, in N·s, delivered over 0.1 s,
     /// T seconds after the walk starts), e.g. `0.5@3`.
     #[arg(long, value_name = "N·s@s", allow_hyphen_values = true, requires = "physics")]
@@ -147,13 +151,6 @@ pub enum OnOff {
     Off,
 }
 
-/// Gyro feedback gains (rad of joint correction per rad/s of body rate), measured on the physics walk (README).
-const BALANCE_ANKLE_PITCH: f64 = 0.0;
-const BALANCE_ANKLE_ROLL: f64 = 0.0;
-const BALANCE_HIP_PITCH: f64 = 0.0;
-const BALANCE_HIP_ROLL: f64 = 0.0;
-/// Low-pass time constant of the gyro feedback [s].
-const BALANCE_FILTER_S: f64 = 0.02;
 /// How long a `--push` lasts [s].
 const PUSH_DURATION_S: f64 = 0.1;
 
@@ -219,39 +216,10 @@ struct Truth {
     w_world: nalgebra::Vector3<f64>,
 }
 
-/// Gyro feedback: the IMU's body rates, low-passed, turned into ankle and hip corrections.
-struct Balance {
-    gains: [f64; 4],
-    rate: nalgebra::Vector3<f64>,
-}
-
-impl Balance {
-    /// Corrections for the targets from the IMU samples of the last tick.
-    fn correct(&mut self, q: &mut JointVector, imu: &[msgs::ImuSample], dt: f64) {
-        if imu.is_empty() {
-            return;
-        }
-        let mean = imu.iter().map(|s| s.angular_velocity).sum::<nalgebra::Vector3<f64>>() / imu.len() as f64;
-        let a = dt / (BALANCE_FILTER_S + dt);
-        self.rate += (mean - self.rate) * a;
-        let (roll, pitch) = (self.rate.x, self.rate.y);
-        let [ap, ar, hp, hr] = self.gains;
-        for (ankle_p, ankle_r, hip_p, hip_r) in [
-            (Joint::LAnklePitch, Joint::LAnkleRoll, Joint::LHipPitch, Joint::LHipRoll),
-            (Joint::RAnklePitch, Joint::RAnkleRoll, Joint::RHipPitch, Joint::RHipRoll),
-        ] {
-            q[ankle_p] += ap * pitch;
-            q[ankle_r] += ar * roll;
-            q[hip_p] += hp * pitch;
-            q[hip_r] += hr * roll;
-        }
-    }
-}
-
 /// The physics side of a walk: the robot, feedback, the push, and what was recorded.
 struct PhysicsRun {
     robot: SharedRobot,
-    balance: Option<Balance>,
+    balance: Option<gait::Balance>,
     push: Option<(f64, f64)>,
     push_done: bool,
     walk_t0: Option<f64>,
@@ -362,6 +330,9 @@ fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
     if let Some(r) = a.rate {
         c.preview.control_rate_hz = r;
     }
+    if let Some(v) = a.physics.servo_lead {
+        c.balance.servo_lead_s = v;
+    }
     let b = &mut c.body;
     for (flag, field) in [
         (shape.head_pan, &mut b.head_pan),
@@ -389,6 +360,8 @@ struct Loop<'a> {
     clock: Box<dyn Clock>,
     dt: f64,
     physics: Option<PhysicsRun>,
+    /// Servo lag feed-forward on the gait's targets (`balance.servo_lead_s` > 0).
+    lead: Option<gait::ServoLead>,
     /// Deadline of the next tick.
     next: Duration,
     ticks_late: usize,
@@ -415,15 +388,22 @@ impl Loop<'_> {
     fn tick(&mut self, target: &JointVector, gait: Option<GaitTick>) -> Result<()> {
         self.clock.sleep_until(self.next);
         let t = self.clock.now().as_secs_f64();
-        let mut corrected = *target;
+        let mut corrected = match (&mut self.lead, &gait) {
+            (Some(l), Some(_)) => self.model.clamp_to_limits(&l.apply(target, self.dt)),
+            _ => *target,
+        };
         let mut truth = None;
         if let Some(ph) = &mut self.physics {
             let mut r = physics::lock(&ph.robot);
             let imu = r.take_imu();
-            if let Some(b) = &mut ph.balance
-                && gait.is_some()
+            if let (Some(b), Some(g)) = (&mut ph.balance, &gait)
+                && !imu.is_empty()
             {
-                b.correct(&mut corrected, &imu, self.dt);
+                let gyro = imu.iter().map(|s| s.angular_velocity).sum::<nalgebra::Vector3<f64>>() / imu.len() as f64;
+                let dq = b.correct(&gyro, self.dt, g.support);
+                for j in Joint::ALL {
+                    corrected[j] += dq[j];
+                }
                 corrected = self.model.clamp_to_limits(&corrected);
             }
             ph.imu_log.extend(imu);
@@ -528,7 +508,7 @@ pub fn run(args: &WalkArgs) -> Result<()> {
     }
     let wall0 = Instant::now();
     let (mut open, physics) = if args.physics.physics {
-        let run = physics_run(args, &model, &initial)?;
+        let run = physics_run(args, &model, &initial, &cfg.balance)?;
         let bus = Bus::new(PhysicsTransport::new(run.robot.clone()), PhysicsTransport::bus_config());
         (HeldBus::Physics(Box::new(bus)), Some(run))
     } else {
@@ -544,6 +524,7 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         ids: servo_ids(&model),
         clock,
         physics,
+        lead: (cfg.balance.servo_lead_s > 0.0).then(|| gait::ServoLead::new(cfg.balance.servo_lead_s)),
         dt: walker.dt(),
         next: Duration::ZERO,
         ticks_late: 0,
@@ -630,7 +611,12 @@ fn parse_push(s: &str) -> Result<(f64, f64)> {
 }
 
 /// The physics robot for `--physics`, standing in the walk's crouch (so the walk starts from rest on the floor).
-fn physics_run(args: &WalkArgs, model: &RobotModel, initial: &JointVector) -> Result<PhysicsRun> {
+fn physics_run(
+    args: &WalkArgs,
+    model: &RobotModel,
+    initial: &JointVector,
+    balance: &gait::BalanceConfig,
+) -> Result<PhysicsRun> {
     let pa = &args.physics;
     let cfg = match &pa.physics_config {
         Some(p) => PhysicsConfig::load(p)?,
@@ -645,16 +631,24 @@ fn physics_run(args: &WalkArgs, model: &RobotModel, initial: &JointVector) -> Re
     } else {
         hil_sim::sensors::config::ImuConfig::default()
     };
-    let gains = [pa.balance_ankle_pitch, pa.balance_ankle_roll, pa.balance_hip_pitch, pa.balance_hip_roll];
-    if gains.iter().any(|g| !(g.is_finite() && g.abs() <= 1.0)) {
-        bail!("--balance-* gains {gains:?}: each must lie within ±1 rad per rad/s");
+    let mut bcfg = balance.clone();
+    for (flag, gain) in [
+        (pa.balance_ankle_pitch, &mut bcfg.ankle_pitch),
+        (pa.balance_ankle_roll, &mut bcfg.ankle_roll),
+        (pa.balance_hip_pitch, &mut bcfg.hip_pitch),
+        (pa.balance_hip_roll, &mut bcfg.hip_roll),
+    ] {
+        if let Some(g) = flag {
+            *gain = g;
+        }
     }
+    bcfg.validate().context("--balance-* gains")?;
     let push = pa.push.as_deref().map(parse_push).transpose()?;
     let bus_cfg = SimBusConfig { servos: 18, baud: args.conn.baud, return_delay_us: Some(0), pacing: true };
     let robot = PhysicsRobot::new(model, &cfg, &bus_cfg, &imu, initial)?.shared();
     Ok(PhysicsRun {
         robot,
-        balance: (pa.balance == OnOff::On).then(|| Balance { gains, rate: nalgebra::Vector3::zeros() }),
+        balance: (pa.balance == OnOff::On && bcfg.has_feedback()).then(|| gait::Balance::new(&bcfg)),
         push,
         push_done: false,
         walk_t0: None,
