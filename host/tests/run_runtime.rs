@@ -355,10 +355,11 @@ fn replay_of_the_log_reproduces_the_odometry() {
     assert!(worst < 1e-6, "slam odom on the log = the runtime's odometry: worst {worst:e} m");
 }
 
-/// `--physics`: the servos drive the rapier3d multibody. Standing stays up and reads the IMU; the open-loop online walk
-/// (no balance feedback in the runtime yet) falls within a few steps, and the fall must trip safety, not go unnoticed.
+/// `--physics`: the servos drive the rapier3d multibody. Standing stays up and reads the IMU; walking, the gyro
+/// feedback of gait.toml's `[balance]` keeps the multibody up and it really travels; the same walk open loop (the
+/// gains zeroed) falls, and the fall trips safety instead of going unnoticed.
 #[test]
-fn physics_twin_stands_and_a_fall_trips_safety() {
+fn physics_twin_walks_with_balance_feedback_and_a_fall_trips_safety() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), false, false, "");
     let cfg = cfg.to_str().unwrap();
@@ -368,19 +369,32 @@ fn physics_twin_stands_and_a_fall_trips_safety() {
     assert_eq!(stand["steps"], 0, "{stand}");
     // 400 Hz IMU from the multibody over the whole run.
     assert!(stand["imu_samples"].as_u64().unwrap() > 1500, "{stand}");
-    let (o, walk) =
-        run(&["--config", cfg, "--sim", "--physics", "--no-ros", "--duration", "4", "--cmd", "0:0.06,0", "--json"]);
-    match walk["safety_trip"]["kind"].as_str() {
-        Some(kind) => {
-            assert_eq!(kind, "fell", "{walk}");
-            assert_eq!(o.status.code(), Some(1), "a trip exits 1");
-        }
-        None => {
-            // Should the walk stay up (balance feedback added), it must have walked.
-            assert!(o.status.success());
-            assert!(walk["distance_x_m"].as_f64().unwrap() > 0.05, "{walk}");
-        }
-    }
+
+    let walk = ["--sim", "--physics", "--no-ros", "--duration", "8", "--cmd", "0:0.08,0", "--json"];
+    let (o, closed) = run(&[&["--config", cfg][..], &walk].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(closed["safety_trip"].is_null(), "the balanced walk stays up: {closed}");
+    let travelled = closed["measured_distance_m"][0].as_f64().unwrap();
+    assert!(travelled > 0.3, "the multibody walked forward {travelled:.3} m: {closed}");
+
+    // Open loop: the same gait with the [balance] gains zeroed.
+    let gait = std::fs::read_to_string(humanoid_tests::workspace_root().join("config/gait.toml")).unwrap();
+    let open_loop: String = gait
+        .lines()
+        .map(|l| if l.starts_with("ankle_roll") || l.starts_with("hip_roll") { "# gain removed" } else { l })
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert_ne!(open_loop, gait, "the shipped gait has roll feedback");
+    let gait_path = dir.path().join("gait_open_loop.toml");
+    std::fs::write(&gait_path, open_loop).unwrap();
+    let text = std::fs::read_to_string(cfg).unwrap();
+    let g = humanoid_tests::workspace_root().join("config/gait.toml");
+    let text = text.replace(&format!("gait = {g:?}"), &format!("gait = {gait_path:?}"));
+    let cfg_open = dir.path().join("host_open_loop.toml");
+    std::fs::write(&cfg_open, text).unwrap();
+    let (o, open) = run(&[&["--config", cfg_open.to_str().unwrap()][..], &walk].concat());
+    assert_eq!(open["safety_trip"]["kind"], "fell", "open loop this walk falls: {open}");
+    assert_eq!(o.status.code(), Some(1), "a trip exits 1");
 }
 
 /// Poses of a nav_msgs/Odometry topic: (stamp ns, pose).

@@ -179,8 +179,11 @@ pub struct RunSummary {
     pub duration_s: f64,
     pub walk_s: f64,
     pub steps: usize,
+    /// The gait's planned pelvis travel.
     pub distance_x_m: f64,
     pub distance_y_m: f64,
+    /// With `--physics`: the pelvis travel the multibody really made (x forward, y left of the start) [m].
+    pub measured_distance_m: Option<[f64; 2]>,
     pub deadline_misses: u64,
     pub worst_late_ms: f64,
     pub read_errors: u64,
@@ -457,6 +460,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     };
     faults.sort_by(|a, b| a.t.total_cmp(&b.t));
     let t0 = clock.now();
+    let physics_start = physics.as_ref().map(|r| hil_sim::physics::lock(r).t_world_base());
 
     // The sensor feed first: a recording that cannot be played is refused before the log or any motion starts.
     let mut t_world_odom = Isometry3::identity();
@@ -584,6 +588,12 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     let mut next_report = cfg.log.timing_interval_s;
     let mut pelvis = standing_pelvis;
     let mut k: i64 = 0;
+    // Closed loop from gait.toml [balance], as `humanoid walk` does: gyro feedback on the physics twin (whose IMU is
+    // the robot's; a recording's IMU is not, and the robot's IMU driver comes later), the servo-lag feed-forward on
+    // every walking robot.
+    let mut balance = (physics.is_some() && gcfg.balance.has_feedback() && opts.sensors_from.is_none())
+        .then(|| gait::Balance::new(&gcfg.balance));
+    let mut lead = (gcfg.balance.servo_lead_s > 0.0).then(|| gait::ServoLead::new(gcfg.balance.servo_lead_s));
 
     loop {
         let slot = t0.add_nanos(k * dt_ns);
@@ -701,6 +711,9 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
             };
         }
 
+        // The physics IMU's samples since the last tick: the balance feedback's gyro now, the sensors' later.
+        let tick_imu = physics.as_ref().map(|r| hil_sim::physics::lock(r).take_imu()).unwrap_or_default();
+
         // 4. Targets.
         let mut gait_tick: Option<GaitTick> = None;
         let t_gait = std::time::Instant::now();
@@ -716,7 +729,21 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
             }
             Phase::Walk | Phase::Stopping => match walker.next_tick() {
                 Ok(tick) => {
-                    target = tick.q;
+                    target = match &mut lead {
+                        Some(l) => model.clamp_to_limits(&l.apply(&tick.q, dt)),
+                        None => tick.q,
+                    };
+                    if let Some(b) = &mut balance
+                        && !tick_imu.is_empty()
+                    {
+                        let gyro = tick_imu.iter().map(|s| s.angular_velocity).sum::<nalgebra::Vector3<f64>>()
+                            / tick_imu.len() as f64;
+                        let dq = b.correct(&gyro, dt, tick.support);
+                        for j in Joint::ALL {
+                            target[j] += dq[j];
+                        }
+                        target = model.clamp_to_limits(&target);
+                    }
                     pelvis = tick.pelvis;
                     if phase == Phase::Stopping {
                         let waited = stop_started.map_or(0.0, |s| stamp.secs_since(s));
@@ -819,10 +846,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         }
         if let Some((tx, _)) = &threads.sensors {
             let (t_world_base, imu) = match &physics {
-                Some(r) => {
-                    let mut r = hil_sim::physics::lock(r);
-                    (t_world_odom * r.t_world_base(), r.take_imu())
-                }
+                Some(r) => (t_world_odom * hil_sim::physics::lock(r).t_world_base(), tick_imu),
                 None => {
                     (t_world_odom * Isometry3::from_parts(Translation3::from(pelvis), Default::default()), Vec::new())
                 }
@@ -909,6 +933,13 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
     }
     let dist =
         last_tick.as_ref().map_or((0.0, 0.0), |t| (t.pelvis.x - standing_pelvis.x, t.pelvis.y - standing_pelvis.y));
+    let measured_distance_m = match (&physics, physics_start) {
+        (Some(r), Some(s0)) => {
+            let d = (s0.inverse() * hil_sim::physics::lock(r).t_world_base()).translation.vector;
+            Some([d.x, d.y])
+        }
+        _ => None,
+    };
     let mut summary = RunSummary {
         simulated,
         rate_hz: cfg.control.rate_hz,
@@ -918,6 +949,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
         steps: walker.steps_started(),
         distance_x_m: dist.0,
         distance_y_m: dist.1,
+        measured_distance_m,
         deadline_misses: timing.deadline_misses,
         worst_late_ms: watchdog.worst_late_ns as f64 * 1e-6,
         read_errors,
