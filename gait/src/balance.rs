@@ -137,6 +137,27 @@ impl Balance {
         }
         dq
     }
+
+    /// The targets `q` offset by [`Balance::correct`] for the mean of this tick's gyro readings (the IMU's samples
+    /// since the last tick); `q` unchanged when there are none. The caller clamps to the joint limits.
+    pub fn apply(
+        &mut self,
+        q: &JointVector,
+        rates: impl IntoIterator<Item = Vector3<f64>>,
+        dt: f64,
+        support: Support,
+    ) -> JointVector {
+        let (sum, n) = rates.into_iter().fold((Vector3::zeros(), 0usize), |(s, n), r| (s + r, n + 1));
+        if n == 0 {
+            return *q;
+        }
+        let dq = self.correct(&(sum / n as f64), dt, support);
+        let mut out = *q;
+        for j in Joint::ALL {
+            out[j] += dq[j];
+        }
+        out
+    }
 }
 
 /// Feed-forward of a position servo's lag: a P-only servo with back-EMF damping `b` and stiffness `kp` trails a

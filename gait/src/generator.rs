@@ -283,22 +283,12 @@ impl GaitGenerator {
 
     /// Support polygon at a tick's plan state (counter-clockwise).
     pub fn support_polygon(&self, tick: &GaitTick) -> Vec<Vector2<f64>> {
-        let mut out = Vec::new();
-        let state = PlanState { support: tick.support, feet: tick.feet, step: tick.step, phase: tick.phase };
-        self.plan.support_polygon(&state, &mut out);
-        out
+        tick_support_polygon(&self.plan, tick)
     }
 
     /// The crouch over the feet as they are at `tick` (both on the floor): where a stopped walk settles.
     pub fn settle_posture(&self, tick: &GaitTick) -> Result<JointVector, GaitError> {
-        let feet =
-            [Vector3::new(tick.feet[0].x, tick.feet[0].y, 0.0), Vector3::new(tick.feet[1].x, tick.feet[1].y, 0.0)];
-        let mid = (self.plan.foot_center(feet[0].xy()) + self.plan.foot_center(feet[1].xy())) / 2.0;
-        let mut poses = self.model.new_poses();
-        let head = (tick.q[Joint::HeadPan], tick.q[Joint::HeadTilt]);
-        let (q, _) = posture(&self.model, &self.cfg, &mut poses, &feet, mid, head, Some(&tick.q))
-            .map_err(|source| GaitError::Ik { t: tick.t, source })?;
-        Ok(q)
+        settle_posture(&self.model, &self.cfg, &self.plan, tick)
     }
 
     /// The next tick, or `None` after the last.
@@ -382,6 +372,31 @@ impl GaitGenerator {
         let centre_y = (self.plan.start_feet[0].y + self.plan.start_feet[1].y) / 2.0;
         Vector2::new(mid.x, centre_y + y)
     }
+}
+
+/// Support polygon of a tick's plan state (counter-clockwise); the generator's and the online walker's.
+pub(crate) fn tick_support_polygon(plan: &FootstepPlan, tick: &GaitTick) -> Vec<Vector2<f64>> {
+    let mut out = Vec::new();
+    let state = PlanState { support: tick.support, feet: tick.feet, step: tick.step, phase: tick.phase };
+    plan.support_polygon(&state, &mut out);
+    out
+}
+
+/// The crouch over the feet as they are at `tick`, a swinging foot put down where it is: where a stopped walk
+/// settles (the generator's and the online walker's).
+pub(crate) fn settle_posture(
+    model: &RobotModel,
+    cfg: &GaitConfig,
+    plan: &FootstepPlan,
+    tick: &GaitTick,
+) -> Result<JointVector, GaitError> {
+    let feet = [Vector3::new(tick.feet[0].x, tick.feet[0].y, 0.0), Vector3::new(tick.feet[1].x, tick.feet[1].y, 0.0)];
+    let mid = (plan.foot_center(feet[0].xy()) + plan.foot_center(feet[1].xy())) / 2.0;
+    let mut poses = model.new_poses();
+    let head = (tick.q[Joint::HeadPan], tick.q[Joint::HeadTilt]);
+    let (q, _) = posture(model, cfg, &mut poses, &feet, mid, head, Some(&tick.q))
+        .map_err(|source| GaitError::Ik { t: tick.t, source })?;
+    Ok(q)
 }
 
 /// Joint targets that put the whole-body COM over `com_xy` with the pelvis upright at the crouch height and the soles

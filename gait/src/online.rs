@@ -21,7 +21,9 @@ use nalgebra::{Point3, Vector2, Vector3};
 
 use crate::config::{GaitConfig, GaitKind};
 use crate::error::GaitError;
-use crate::generator::{GaitTick, Raw, emit_tick, foot_shape, max_feet_apart, posture};
+use crate::generator::{
+    GaitTick, Raw, emit_tick, foot_shape, max_feet_apart, posture, settle_posture, tick_support_polygon,
+};
 use crate::plan::{Footstep, FootstepPlan, PlanState, Support, side_index};
 use crate::preview::{CartAxis, PreviewGains};
 
@@ -328,23 +330,13 @@ impl OnlineWalker {
 
     /// Support polygon of a tick (counter-clockwise).
     pub fn support_polygon(&self, tick: &GaitTick) -> Vec<Vector2<f64>> {
-        let mut out = Vec::new();
-        let state = PlanState { support: tick.support, feet: tick.feet, step: tick.step, phase: tick.phase };
-        self.shape.support_polygon(&state, &mut out);
-        out
+        tick_support_polygon(&self.shape, tick)
     }
 
     /// The crouch over the feet as they are at `tick` (a swinging foot put down where it is): where a stopped walk
     /// settles.
     pub fn settle_posture(&self, tick: &GaitTick) -> Result<JointVector, GaitError> {
-        let feet =
-            [Vector3::new(tick.feet[0].x, tick.feet[0].y, 0.0), Vector3::new(tick.feet[1].x, tick.feet[1].y, 0.0)];
-        let mid = (self.shape.foot_center(feet[0].xy()) + self.shape.foot_center(feet[1].xy())) / 2.0;
-        let mut poses = self.model.new_poses();
-        let head = (tick.q[Joint::HeadPan], tick.q[Joint::HeadTilt]);
-        let (q, _) = posture(&self.model, &self.cfg, &mut poses, &feet, mid, head, Some(&tick.q))
-            .map_err(|source| GaitError::Ik { t: tick.t, source })?;
-        Ok(q)
+        settle_posture(&self.model, &self.cfg, &self.shape, tick)
     }
 
     /// The next tick (one tick of latency inside, for the multibody ZMP's central difference).

@@ -443,6 +443,21 @@ fn recorded_dataset(dir: &Path, seconds: &str) -> PathBuf {
     bag
 }
 
+/// `humanoid run --sim` on `cfg` for `secs`, its sensors played from `bag`, logged to `log`.
+fn run_replaying(cfg: &Path, bag: &Path, log: &Path, secs: &str) -> (Output, Value) {
+    let (cfg, bag, log) = (cfg.to_str().unwrap(), bag.to_str().unwrap(), log.to_str().unwrap());
+    run(&["--config", cfg, "--sim", "--no-ros", "--duration", secs, "--sensors-from", bag, "--mcap", log, "--json"])
+}
+
+/// Run time minus recording time: the first IMU sample of the run's log against the recording's.
+fn replay_offset(run_msgs: &[McapMessage], bag_msgs: &[McapMessage]) -> i64 {
+    let first_imu = |m: &[McapMessage]| {
+        let s = on(m, "/imu/data").next().unwrap().decode::<sensor_msgs::Imu>().unwrap();
+        msgs::Stamp::from_ros(s.header.stamp).nanos()
+    };
+    first_imu(run_msgs) - first_imu(bag_msgs)
+}
+
 /// `--sensors-from`: a recording's IMU and LiDAR drive the odometry on the run's clock. The simulated robot stands
 /// still, so every metre the odometry reports comes from the recording — and it must follow the recording's own
 /// ground truth. The run's log is then a recording like any other: `humanoid replay` reproduces it.
@@ -452,19 +467,7 @@ fn recorded_sensors_drive_the_odometry_of_a_run() {
     let bag = recorded_dataset(dir.path(), "9");
     let cfg = config(dir.path(), true, true, "");
     let log = dir.path().join("run.mcap");
-    let (o, v) = run(&[
-        "--config",
-        cfg.to_str().unwrap(),
-        "--sim",
-        "--no-ros",
-        "--duration",
-        "9",
-        "--sensors-from",
-        bag.to_str().unwrap(),
-        "--mcap",
-        log.to_str().unwrap(),
-        "--json",
-    ]);
+    let (o, v) = run_replaying(&cfg, &bag, &log, "9");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(v["sensor_source"], "replay", "{v}");
     assert_eq!(v["steps"], 0, "the robot itself stands: {v}");
@@ -477,11 +480,7 @@ fn recorded_sensors_drive_the_odometry_of_a_run() {
     assert!(v["sensor_report"].as_str().unwrap().contains("played to its end"), "{v}");
 
     // The recording's time line mapped onto the run's: the first IMU sample of each.
-    let first_imu = |m: &[McapMessage]| {
-        let s = on(m, "/imu/data").next().unwrap().decode::<sensor_msgs::Imu>().unwrap();
-        msgs::Stamp::from_ros(s.header.stamp).nanos()
-    };
-    let offset = first_imu(&run_msgs) - first_imu(&bag_msgs);
+    let offset = replay_offset(&run_msgs, &bag_msgs);
     let truth = odometry_poses(&bag_msgs, "/ground_truth/odom");
     let odom = odometry_poses(&run_msgs, "/odom");
     assert!(odom.len() as u64 + 15 >= n_lidar, "a pose for (nearly) every frame: {} of {n_lidar}", odom.len());
@@ -617,19 +616,7 @@ fn gaussian_tracking_runs_beside_the_odometry() {
     let text = std::fs::read_to_string(&cfg).unwrap().replacen("[files]\n", &format!("[files]\ngs = {gs:?}\n"), 1);
     std::fs::write(&cfg, text).unwrap();
     let log = dir.path().join("run.mcap");
-    let (o, v) = run(&[
-        "--config",
-        cfg.to_str().unwrap(),
-        "--sim",
-        "--no-ros",
-        "--duration",
-        "9",
-        "--sensors-from",
-        bag.to_str().unwrap(),
-        "--mcap",
-        log.to_str().unwrap(),
-        "--json",
-    ]);
+    let (o, v) = run_replaying(&cfg, &bag, &log, "9");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let g = &v["gaussian_map"];
     println!("gaussian map: {g}");
@@ -649,11 +636,7 @@ fn gaussian_tracking_runs_beside_the_odometry() {
 
     // The true camera: the recording's base pose times the head chain at the recorded head joints.
     let model = kinematics::RobotModel::load(&humanoid_tests::workspace_root().join("config/robot.toml")).unwrap();
-    let first_imu = |m: &[McapMessage]| {
-        let s = on(m, "/imu/data").next().unwrap().decode::<sensor_msgs::Imu>().unwrap();
-        msgs::Stamp::from_ros(s.header.stamp).nanos()
-    };
-    let offset = first_imu(&run_msgs) - first_imu(&bag_msgs);
+    let offset = replay_offset(&run_msgs, &bag_msgs);
     let truth = odometry_poses(&bag_msgs, "/ground_truth/odom");
     let head: Vec<(i64, f64, f64)> = on(&bag_msgs, "/joint_states")
         .map(|m| {

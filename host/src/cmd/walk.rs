@@ -399,12 +399,8 @@ impl Loop<'_> {
             if let (Some(b), Some(g)) = (&mut ph.balance, &gait)
                 && !imu.is_empty()
             {
-                let gyro = imu.iter().map(|s| s.angular_velocity).sum::<nalgebra::Vector3<f64>>() / imu.len() as f64;
-                let dq = b.correct(&gyro, self.dt, g.support);
-                for j in Joint::ALL {
-                    corrected[j] += dq[j];
-                }
-                corrected = self.model.clamp_to_limits(&corrected);
+                let q = b.apply(&corrected, imu.iter().map(|s| s.angular_velocity), self.dt, g.support);
+                corrected = self.model.clamp_to_limits(&q);
             }
             ph.imu_log.extend(imu);
             if gait.is_some() && ph.walk_t0.is_none() {

@@ -736,13 +736,8 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                     if let Some(b) = &mut balance
                         && !tick_imu.is_empty()
                     {
-                        let gyro = tick_imu.iter().map(|s| s.angular_velocity).sum::<nalgebra::Vector3<f64>>()
-                            / tick_imu.len() as f64;
-                        let dq = b.correct(&gyro, dt, tick.support);
-                        for j in Joint::ALL {
-                            target[j] += dq[j];
-                        }
-                        target = model.clamp_to_limits(&target);
+                        let q = b.apply(&target, tick_imu.iter().map(|s| s.angular_velocity), dt, tick.support);
+                        target = model.clamp_to_limits(&q);
                     }
                     pelvis = tick.pelvis;
                     if phase == Phase::Stopping {
