@@ -126,3 +126,28 @@ fn weld_names_are_checked_and_welding_keeps_the_stand() {
     }
     assert!((heights[0] - heights[1]).abs() < 1e-3, "welded {} vs articulated {}", heights[0], heights[1]);
 }
+
+#[test]
+fn bus_transactions_cost_their_wire_time_and_a_silent_servo_its_timeout_in_physics_time() {
+    let q0 = crouch(0.4);
+    let (r, mut bus, model) = robot(&q0);
+    let ids: Vec<u8> = Joint::ALL.iter().map(|j| model.joint(*j).servo_id).collect();
+    let t0 = lock(&r).time_ns();
+    let states = bus.sync_read_state(&ids, StateFields::Motion).expect("read");
+    assert!(states.iter().all(|(_, s)| s.is_ok()));
+    // A 30-byte request and 18 replies of 12 bytes at 10 µs a byte: ≈2.5 ms of stepped physics.
+    let cost = (lock(&r).time_ns() - t0) as f64 * 1e-9;
+    assert!((0.002..0.004).contains(&cost), "{cost}");
+    // A servo that never answers: the driver's timeout passes in simulated time, the physics goes on stepping.
+    lock(&r).bus_mut().set_faults(ids[4], crate::ServoFaults { no_reply: true, ..Default::default() });
+    let (t1, s1) = {
+        let r = lock(&r);
+        (r.time_ns(), r.steps())
+    };
+    let states = bus.sync_read_state(&ids, StateFields::Motion).expect("read");
+    assert!(states[4].1.is_err() && states[3].1.is_ok() && states[5].1.is_ok());
+    let r = lock(&r);
+    let cost = (r.time_ns() - t1) as f64 * 1e-9;
+    assert!((0.003..0.012).contains(&cost), "{cost}");
+    assert!(r.steps() > s1, "the physics must step through the timeout");
+}

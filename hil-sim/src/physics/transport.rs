@@ -1,30 +1,43 @@
-//! The bus reached in simulated time: the driver's `Bus` talks to the physics robot's servos, and waiting for a
-//! reply steps the physics instead of the wall clock.
+//! The bus reached in the physics robot's simulated time: waiting for a reply steps the physics instead of the wall
+//! clock (the transport itself is [`crate::simtime::SimTimeTransport`], shared with the kinematic twin).
 
-use std::io;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use servo_ctl::{BusConfig, Transport};
+use servo_ctl::BusConfig;
 
 use super::{SharedRobot, lock};
+use crate::bus::SimBus;
+use crate::simtime::{SimTimeHost, SimTimeTransport};
 
 /// A `servo_ctl::Transport` onto a [`super::PhysicsRobot`]'s bus, in the robot's simulated time.
 ///
 /// Writing hands the bytes to the bus at the simulation's clock (the bus paces them at the baud rate, in simulated
-/// time); reading steps the physics until the next reply byte is due and returns it. When no byte will come (a silent
-/// servo), a read returns at once with nothing: the timeout has passed in simulated time.
-pub struct PhysicsTransport {
-    robot: SharedRobot,
-    out: Vec<u8>,
+/// time); reading steps the physics until the reply burst has arrived. When no byte will come (a silent servo), the
+/// driver's timeout passes in simulated time — the physics steps through it, as the robot would go on moving.
+pub type PhysicsTransport = SimTimeTransport<SharedRobot>;
+
+impl SimTimeHost for SharedRobot {
+    fn with_bus<R>(&mut self, f: impl FnOnce(&mut SimBus, u64) -> R) -> R {
+        let mut r = lock(self);
+        let now = r.time_ns();
+        f(r.bus_mut(), now)
+    }
+    fn advance_to(&mut self, ns: u64) {
+        lock(self).advance_to(ns);
+    }
+    fn baud(&self) -> u32 {
+        lock(self).bus().baud()
+    }
 }
 
-impl PhysicsTransport {
+impl SimTimeTransport<SharedRobot> {
+    /// The simulated servos answer with return delay 0 (see [`Self::bus_config`]).
     pub fn new(robot: SharedRobot) -> Self {
-        Self { robot, out: Vec::new() }
+        SimTimeTransport::with_host(robot, &Self::bus_config(), "sim-physics")
     }
 
     pub fn robot(&self) -> &SharedRobot {
-        &self.robot
+        self.host()
     }
 
     /// The driver settings for this transport: the simulated servos answer with return delay 0 (set the bus up with
@@ -37,54 +50,5 @@ impl PhysicsTransport {
             enforce_wire_time: false,
             ..BusConfig::default()
         }
-    }
-}
-
-impl Transport for PhysicsTransport {
-    fn write_all(&mut self, bytes: &[u8]) -> io::Result<()> {
-        let mut r = lock(&self.robot);
-        let now = r.time_ns();
-        r.bus_mut().receive(bytes, now);
-        Ok(())
-    }
-
-    fn read(&mut self, buf: &mut [u8], _deadline: Instant) -> io::Result<usize> {
-        if self.out.is_empty() {
-            let mut r = lock(&self.robot);
-            let now = r.time_ns();
-            r.bus_mut().take_due(now, &mut self.out);
-            if self.out.is_empty() {
-                let Some(due) = r.bus().next_due() else { return Ok(0) };
-                r.advance_to(due);
-                let now = r.time_ns();
-                r.bus_mut().take_due(now, &mut self.out);
-            }
-        }
-        let n = buf.len().min(self.out.len());
-        buf[..n].copy_from_slice(&self.out[..n]);
-        self.out.drain(..n);
-        Ok(n)
-    }
-
-    fn discard_input(&mut self) -> io::Result<()> {
-        self.out.clear();
-        let mut r = lock(&self.robot);
-        let now = r.time_ns();
-        let mut sink = Vec::new();
-        r.bus_mut().take_due(now, &mut sink);
-        Ok(())
-    }
-
-    fn baud(&self) -> u32 {
-        lock(&self.robot).bus().baud()
-    }
-
-    fn set_baud(&mut self, baud: u32) -> io::Result<()> {
-        lock(&self.robot).bus_mut().set_baud(baud);
-        Ok(())
-    }
-
-    fn describe(&self) -> String {
-        "sim-physics".into()
     }
 }

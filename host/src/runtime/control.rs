@@ -29,7 +29,7 @@ use msgs::{ImuSample, RosMessage, Stamp};
 use nalgebra::{Isometry3, Translation3};
 use servo_ctl::{Bus, BusConfig, Goal, ServoBus, ServoOps, StateFields, StatusBits};
 
-use super::clock::{Clock, SimClock, SimClockTransport, WallClock};
+use super::clock::{Clock, SimClock, WallClock, sim_clock_transport};
 use super::config::{FaultAction, RuntimeConfig};
 use super::gaussian::{self, GsPlacer, GsSummary, GsThread};
 use super::log::{Attachment, LogSender, Logger};
@@ -440,8 +440,7 @@ pub fn run(opts: RunOptions) -> Result<RunSummary> {
                 enforce_wire_time: false,
                 ..BusConfig::default()
             };
-            let rd = bc.return_delay;
-            let bus = Bus::new(SimClockTransport::new(shared.clone(), clock.clone(), rd), bc);
+            let bus = Bus::new(sim_clock_transport(shared.clone(), clock.clone(), &bc), bc);
             (Box::new(clock), Box::new(bus), Some(shared), faults)
         }
         BusSource::Physics { faults, config } => {
