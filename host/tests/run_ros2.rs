@@ -1,7 +1,7 @@
 //! ROS 2 interop: a Cyclone DDS participant (the `cyclonedds` Python peer, not our code) and `humanoid run --sim`
 //! inside a private network namespace with only loopback (`unshare -n`). The peer receives `/joint_states`,
-//! `/odom` and `/gait/com`; its `/cmd_walk` reaches the host and starts the walk, and an out-of-range one is refused
-//! with a logged reason.
+//! `/odom`, `/gait/com` and the head camera's `/camera/image_raw` + `/camera/camera_info`; its `/cmd_walk` reaches the
+//! host and starts the walk, and an out-of-range one is refused with a logged reason.
 
 use std::process::Command;
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from cyclonedds.core import Policy, Qos
 from cyclonedds.domain import DomainParticipant
 from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.types import array, float64, int32, sequence, uint32
+from cyclonedds.idl.types import array, float64, int32, sequence, uint8, uint32
 from cyclonedds.pub import DataWriter
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
@@ -88,6 +88,38 @@ class PointStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PointStamped_"
     header: Header
     point: Point
 
+@dataclass
+class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
+    header: Header
+    height: uint32
+    width: uint32
+    encoding: str
+    is_bigendian: uint8
+    step: uint32
+    data: sequence[uint8]
+
+@dataclass
+class RegionOfInterest(IdlStruct, typename="sensor_msgs::msg::dds_::RegionOfInterest_"):
+    x_offset: uint32
+    y_offset: uint32
+    height: uint32
+    width: uint32
+    do_rectify: bool
+
+@dataclass
+class CameraInfo(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
+    header: Header
+    height: uint32
+    width: uint32
+    distortion_model: str
+    d: sequence[float64]
+    k: array[float64, 9]
+    r: array[float64, 9]
+    p: array[float64, 12]
+    binning_x: uint32
+    binning_y: uint32
+    roi: RegionOfInterest
+
 humanoid, config, log, summary = sys.argv[1:5]
 host = subprocess.Popen([humanoid, "run", "--config", config, "--sim", "--speed", "1", "--duration", "60",
                          "--mcap", log, "--json"], stdout=open(summary, "w"), stderr=subprocess.PIPE)
@@ -97,7 +129,10 @@ js = DataReader(dp, Topic(dp, "rt/joint_states", JointState), qos=qos)
 od = DataReader(dp, Topic(dp, "rt/odom", Odometry), qos=qos)
 com = DataReader(dp, Topic(dp, "rt/gait/com", PointStamped), qos=qos)
 cmd = DataWriter(dp, Topic(dp, "rt/cmd_walk", Twist), qos=qos)
-out = {"joint_states": 0, "odom": 0, "names": [], "com_x": [], "odom_frame": ""}
+img = DataReader(dp, Topic(dp, "rt/camera/image_raw", Image), qos=qos)
+info = DataReader(dp, Topic(dp, "rt/camera/camera_info", CameraInfo), qos=qos)
+out = {"joint_states": 0, "odom": 0, "names": [], "com_x": [], "odom_frame": "", "images": 0, "image": {},
+       "infos": 0, "info": {}}
 def pump():
     for m in js.take(N=100):
         out["joint_states"] += 1
@@ -107,6 +142,15 @@ def pump():
         out["odom_frame"] = m.header.frame_id + ">" + m.child_frame_id
     for m in com.take(N=100):
         out["com_x"].append(m.point.x)
+    for m in img.take(N=10):
+        out["images"] += 1
+        out["image"] = {"width": m.width, "height": m.height, "encoding": m.encoding, "step": m.step,
+                        "bytes": len(m.data), "frame": m.header.frame_id,
+                        "mean": sum(m.data) / max(len(m.data), 1)}
+    for m in info.take(N=10):
+        out["infos"] += 1
+        out["info"] = {"width": m.width, "height": m.height, "model": m.distortion_model, "k": list(m.k),
+                       "d": len(m.d)}
 t0 = time.time()
 sent_bad = sent_good = False
 while time.time() - t0 < 50:
@@ -119,7 +163,7 @@ while time.time() - t0 < 50:
     if sent_bad and not sent_good and t > 5:
         cmd.write(Twist(Vector3(0.06, 0.0, 0.0), Vector3(0.0, 0.0, 0.0)))
         sent_good = True
-    if sent_good and out["odom"] >= 5 and len(out["com_x"]) > 10 and out["com_x"][-1] - out["com_x"][0] > 0.03:
+    if sent_good and out["odom"] >= 5 and out["images"] >= 3 and len(out["com_x"]) > 10 and out["com_x"][-1] - out["com_x"][0] > 0.03:
         break
     time.sleep(0.02)
 host.send_signal(signal.SIGTERM)
@@ -145,15 +189,18 @@ fn cyclone_dds_peer_reads_state_and_steers_the_walk_inside_a_private_network() {
     }
     let dir = tempfile::tempdir().unwrap();
     let c = humanoid_tests::workspace_root().join("config");
+    // The head camera at a quarter of its resolution and 10 Hz, so rendering it keeps up on a CI core.
+    let sensors = dir.path().join("sensors.toml");
+    std::fs::write(&sensors, small_camera(&std::fs::read_to_string(c.join("sensors.toml")).unwrap())).unwrap();
     let cfg = dir.path().join("host.toml");
     std::fs::write(
         &cfg,
         format!(
-            "[files]\nrobot = {:?}\ngait = {:?}\n[sim]\nworld = {:?}\nsensors = {:?}\n",
+            "[files]\nrobot = {:?}\ngait = {:?}\n[sim]\nworld = {:?}\nsensors = {:?}\ncamera = true\n",
             c.join("robot.toml"),
             c.join("gait.toml"),
             c.join("worlds/room.toml"),
-            c.join("sensors.toml")
+            sensors
         ),
     )
     .unwrap();
@@ -197,4 +244,31 @@ fn cyclone_dds_peer_reads_state_and_steers_the_walk_inside_a_private_network() {
     let refusal = s["events"].as_array().unwrap().iter().find(|e| e["kind"] == "command_refused").unwrap();
     assert!(refusal["detail"].as_str().unwrap().contains("forward_speed = 0.5"), "{refusal}");
     assert_eq!(s["stopped_by"], "signal");
+    // The camera: rendered images and their calibration reached the peer, as a ROS 2 viewer would get them.
+    assert!(p["images"].as_u64().unwrap() >= 3 && p["infos"].as_u64().unwrap() >= 3, "{p}");
+    let (im, info) = (&p["image"], &p["info"]);
+    assert_eq!((im["width"].as_u64(), im["height"].as_u64()), (Some(160), Some(120)), "{im}");
+    assert_eq!(im["encoding"], "rgb8", "{im}");
+    assert_eq!(im["bytes"].as_u64(), Some(160 * 120 * 3), "{im}");
+    assert!(im["mean"].as_f64().unwrap() > 5.0, "a rendered scene, not a black frame: {im}");
+    assert_eq!((info["width"].as_u64(), info["height"].as_u64()), (Some(160), Some(120)), "{info}");
+    assert_eq!(info["model"], "plumb_bob", "{info}");
+    let k = info["k"].as_array().unwrap();
+    assert!((k[0].as_f64().unwrap() - 615.4 / 4.0).abs() < 1e-6, "fx of the sensors config: {info}");
+}
+
+/// `sensors.toml` with the camera at a quarter of its resolution (intrinsics scaled with it) and 10 Hz.
+fn small_camera(toml_text: &str) -> String {
+    let mut v: toml::Value = toml::from_str(toml_text).unwrap();
+    let cam = v.get_mut("camera").and_then(|c| c.as_table_mut()).unwrap();
+    for key in ["width", "height"] {
+        let n = cam[key].as_integer().unwrap();
+        cam.insert(key.into(), toml::Value::Integer(n / 4));
+    }
+    for key in ["fx", "fy", "cx", "cy"] {
+        let x = cam[key].as_float().unwrap();
+        cam.insert(key.into(), toml::Value::Float(x / 4.0));
+    }
+    cam.insert("rate_hz".into(), toml::Value::Float(10.0));
+    toml::to_string(&v).unwrap()
 }

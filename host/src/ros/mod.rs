@@ -33,16 +33,34 @@ pub enum RosOut {
     GsPose(geometry_msgs::PoseStamped),
 }
 
+/// One camera frame: the image and its calibration, published together (a viewer needs both).
+#[derive(Debug, Clone)]
+pub struct CameraOut {
+    pub image: sensor_msgs::Image,
+    pub info: sensor_msgs::CameraInfo,
+}
+
 /// The loop's handle on the bridge.
 #[derive(Clone)]
 pub struct RosSender {
     tx: Option<Sender<RosOut>>,
+    /// Images have their own short queue: a slow subscriber costs frames, never megabytes of backlog.
+    camera: Option<Sender<CameraOut>>,
     dropped: Arc<AtomicU64>,
 }
 
 impl RosSender {
     pub fn none() -> RosSender {
-        RosSender { tx: None, dropped: Arc::default() }
+        RosSender { tx: None, camera: None, dropped: Arc::default() }
+    }
+
+    /// Queues a camera frame; when the last two have not gone out yet, this one is dropped (and counted).
+    pub fn send_camera(&self, m: CameraOut) {
+        if let Some(tx) = &self.camera
+            && tx.try_send(m).is_err()
+        {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
     }
 
     pub fn send(&self, m: RosOut) {
@@ -100,6 +118,8 @@ struct Pubs {
     com: Publisher<geometry_msgs::PointStamped>,
     clock: Publisher<rosgraph_msgs::Clock>,
     gs_pose: Publisher<geometry_msgs::PoseStamped>,
+    image: Publisher<sensor_msgs::Image>,
+    camera_info: Publisher<sensor_msgs::CameraInfo>,
 }
 
 impl RosBridge {
@@ -137,6 +157,8 @@ impl RosBridge {
             com: publisher!(geometry_msgs::PointStamped, "gait/com"),
             clock: publisher!(rosgraph_msgs::Clock, "clock"),
             gs_pose: publisher!(geometry_msgs::PoseStamped, "gs/camera_pose"),
+            image: publisher!(sensor_msgs::Image, "camera/image_raw"),
+            camera_info: publisher!(sensor_msgs::CameraInfo, "camera/camera_info"),
         };
         let cmd_topic = node
             .create_topic(&ros_name("cmd_walk")?, type_name::<geometry_msgs::Twist>(), &q)
@@ -145,6 +167,7 @@ impl RosBridge {
             .create_subscription::<geometry_msgs::Twist>(&cmd_topic, None)
             .map_err(|e| anyhow!("subscription /cmd_walk: {e:?}"))?;
         let (tx, rx) = bounded::<RosOut>(4096);
+        let (camera_tx, camera_rx) = bounded::<CameraOut>(2);
         let stop = Arc::new(AtomicBool::new(false));
         let s = stop.clone();
         let thread = std::thread::Builder::new()
@@ -152,10 +175,11 @@ impl RosBridge {
             .spawn(move || {
                 // The node and context live as long as the thread.
                 let _keep = (ctx, node);
-                serve(&pubs, &sub, &rx, &commands, &s)
+                serve(&pubs, &sub, &rx, &camera_rx, &commands, &s)
             })
             .context("starting the ROS 2 thread")?;
-        Ok(RosBridge { sender: RosSender { tx: Some(tx), dropped: Arc::default() }, stop, thread: Some(thread) })
+        let sender = RosSender { tx: Some(tx), camera: Some(camera_tx), dropped: Arc::default() };
+        Ok(RosBridge { sender, stop, thread: Some(thread) })
     }
 
     pub fn sender(&self) -> RosSender {
@@ -175,6 +199,7 @@ fn serve(
     p: &Pubs,
     sub: &ros2_client::Subscription<geometry_msgs::Twist>,
     rx: &Receiver<RosOut>,
+    camera: &Receiver<CameraOut>,
     commands: &Sender<geometry_msgs::Twist>,
     stop: &AtomicBool,
 ) {
@@ -188,6 +213,12 @@ fn serve(
         }
         while let Ok(m) = rx.try_recv() {
             publish(p, m);
+        }
+        while let Ok(c) = camera.try_recv() {
+            let r = p.image.publish(c.image).map_err(|e| format!("{e:?}"));
+            if let Err(e) = r.and_then(|_| p.camera_info.publish(c.info).map_err(|e| format!("{e:?}"))) {
+                tracing::debug!("ROS 2 publish (camera): {e}");
+            }
         }
         loop {
             match sub.take() {

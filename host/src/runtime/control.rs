@@ -37,7 +37,7 @@ use super::odometry::{self, Odometry};
 use super::safety::{Limiter, ServoMonitor, Trip, Watchdog};
 use super::sensors::{BagSensors, PoseSample, SensorEvent, SensorFeed, SensorSim};
 use super::timing::Timing;
-use crate::ros::{RosBridge, RosOut, RosSender};
+use crate::ros::{CameraOut, RosBridge, RosOut, RosSender};
 
 /// A fault injected into the simulated bus at a simulated time.
 #[derive(Debug, Clone, PartialEq)]
@@ -327,9 +327,11 @@ fn start_sensors(
                             SensorEvent::Imu(back)
                         }
                         SensorEvent::Camera(c) => {
-                            out.log("/camera/image_raw", c.image.stamp, &c.image.to_ros());
+                            let image = c.image.to_ros();
+                            out.log("/camera/image_raw", c.image.stamp, &image);
                             let info = c.intrinsics.to_camera_info(c.image.stamp, &c.image.frame_id);
                             out.log("/camera/camera_info", c.image.stamp, &info);
+                            out.ros.send_camera(CameraOut { image, info });
                             SensorEvent::Camera(c)
                         }
                         SensorEvent::Lidar(f) => {
