@@ -73,6 +73,30 @@ pub(crate) struct Raw {
     pub(crate) links: Vec<Vector3<f64>>,
 }
 
+impl Raw {
+    /// Solves the posture for this tick's feet and COM reference (`state`, `com_ref`), starting from the last tick's
+    /// joints, and records the joints, pelvis, whole-body COM and every link's COM.
+    pub(crate) fn solve(
+        &mut self,
+        model: &RobotModel,
+        cfg: &GaitConfig,
+        poses: &mut LinkPoses,
+        head: (f64, f64),
+        prev_q: &JointVector,
+    ) -> Result<(), GaitError> {
+        let t = self.t;
+        let (q, pelvis) = posture(model, cfg, poses, &self.state.feet, self.com_ref, head, Some(prev_q))
+            .map_err(|source| GaitError::Ik { t, source })?;
+        for (i, b) in model.bodies().iter().enumerate() {
+            self.links[i] = pelvis + (poses.body(i) * Point3::from(b.inertial.com)).coords;
+        }
+        self.com = pelvis + model.com_from_poses(poses);
+        self.q = q;
+        self.pelvis = pelvis;
+        Ok(())
+    }
+}
+
 /// Generates the walk tick by tick. Built only from a plan that passed every check, so `next_tick` does not fail on
 /// a valid model.
 #[derive(Debug, Clone)]
@@ -336,21 +360,9 @@ impl GaitGenerator {
         };
         let prev_q = self.hist[(slot + 2) % 3].q;
         let head = self.cfg.body.head_at(t, self.plan.t_end);
-        let (q, pelvis) = posture(&self.model, &self.cfg, &mut self.poses, &state.feet, com_ref, head, Some(&prev_q))
-            .map_err(|source| GaitError::Ik { t, source })?;
         let raw = &mut self.hist[slot];
-        for (i, b) in self.model.bodies().iter().enumerate() {
-            raw.links[i] = pelvis + (self.poses.body(i) * Point3::from(b.inertial.com)).coords;
-        }
-        raw.com = pelvis + self.model.com_from_poses(&self.poses);
-        raw.t = t;
-        raw.state = state;
-        raw.q = q;
-        raw.com_ref = com_ref;
-        raw.zmp_ref = zmp_ref;
-        raw.zmp_cart = zmp_cart;
-        raw.pelvis = pelvis;
-        Ok(())
+        (raw.t, raw.state, raw.com_ref, raw.zmp_ref, raw.zmp_cart) = (t, state, com_ref, zmp_ref, zmp_cart);
+        raw.solve(&self.model, &self.cfg, &mut self.poses, head, &prev_q)
     }
 
     /// The paper's COM (§4.2): over the middle of the feet fore-aft, a sinusoidal sway toward the support foot, one

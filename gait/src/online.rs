@@ -17,7 +17,7 @@
 use std::collections::VecDeque;
 
 use kinematics::{Joint, JointVector, LinkPoses, RobotModel, Side};
-use nalgebra::{Point3, Vector2, Vector3};
+use nalgebra::{Vector2, Vector3};
 
 use crate::config::{GaitConfig, GaitKind};
 use crate::error::GaitError;
@@ -389,21 +389,9 @@ impl OnlineWalker {
         }
         let prev_q = self.hist[(slot + 2) % 3].q;
         let head = (self.cfg.body.head_pan, self.cfg.body.head_tilt);
-        let (q, pelvis) = posture(&self.model, &self.cfg, &mut self.poses, &state.feet, c, head, Some(&prev_q))
-            .map_err(|source| GaitError::Ik { t, source })?;
         let raw = &mut self.hist[slot];
-        for (i, b) in self.model.bodies().iter().enumerate() {
-            raw.links[i] = pelvis + (self.poses.body(i) * Point3::from(b.inertial.com)).coords;
-        }
-        raw.com = pelvis + self.model.com_from_poses(&self.poses);
-        raw.t = t;
-        raw.state = state;
-        raw.q = q;
-        raw.com_ref = c;
-        raw.zmp_ref = zr;
-        raw.zmp_cart = zcart;
-        raw.pelvis = pelvis;
-        Ok(())
+        (raw.t, raw.state, raw.com_ref, raw.zmp_ref, raw.zmp_cart) = (t, state, c, zr, zcart);
+        raw.solve(&self.model, &self.cfg, &mut self.poses, head, &prev_q)
     }
 
     /// Feet after every planned step.
