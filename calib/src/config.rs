@@ -275,6 +275,100 @@ impl Default for RingConfig {
     }
 }
 
+/// One coarse-to-fine level of the dense search: the IDT's reach and the grid steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DenseLevel {
+    /// γ' of the inverse distance transform, per pixel (0.98: an edge still counts a third 50 px away).
+    pub decay: f64,
+    pub rotation_step_deg: f64,
+    pub translation_step_m: f64,
+}
+
+/// Dense, correspondence-free alignment of one spinning-LiDAR frame ([`crate::dense`], Levinson & Thrun 2013).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DenseConfig {
+    /// Use it for ring clouds (instead of point-to-line matching of the ring edges, which locks on to clutter).
+    pub enabled: bool,
+    /// Weight of a depth discontinuity: `min(jump, max_jump_m)^gamma`.
+    pub gamma: f64,
+    pub min_jump_m: f64,
+    pub min_jump_ratio: f64,
+    pub max_jump_m: f64,
+    pub min_range_m: f64,
+    pub max_range_m: f64,
+    /// Intensity steps along a ring on a continuous surface (range spread of the four returns below
+    /// `continuity_ratio` · range + 5 cm): local maxima above `min_intensity_jump` (file units) vote with
+    /// `intensity_weight · (min(step, intensity_scale) / intensity_scale)^gamma` (0 = depth edges only).
+    pub min_intensity_jump: f64,
+    pub intensity_scale: f64,
+    pub intensity_weight: f64,
+    pub continuity_ratio: f64,
+    /// σ of the blur before the edge map, pixels (0: none).
+    pub blur_px: f64,
+    /// α of the IDT: the share of the pixel's own edge strength.
+    pub alpha: f64,
+    pub levels: Vec<DenseLevel>,
+    /// The local mean of the IDT is subtracted over a window of this many reaches `1/(1−γ')` (0: off), so
+    /// clutter does not attract (see [`crate::dense::DenseImage::idt_contrast`]).
+    pub background_reach: f64,
+    /// Hill-climbing moves per level at most.
+    pub max_moves: usize,
+    /// Whether the translation is searched too (false: rotation only): across the optical axis (camera x, y),
+    /// and along it (z) only with `translation_along_axis`. From one street frame neither is reliable (on the
+    /// OpenCalib pairs it ends 3–11 cm off and its `converged` is not to be trusted), hence off by default.
+    pub translation: bool,
+    pub translation_along_axis: bool,
+    /// The global step: rotations within ±`grid_deg` in `grid_step_deg` steps on the coarsest map; `starts`
+    /// searches (the guess + the best distinct cells); the result agrees with a start ending within
+    /// `agree_deg`/`agree_m` of it.
+    pub grid_deg: f64,
+    pub grid_step_deg: f64,
+    pub starts: usize,
+    pub agree_deg: f64,
+    pub agree_m: f64,
+}
+
+impl Default for DenseConfig {
+    fn default() -> Self {
+        let l =
+            |decay, rotation_step_deg, translation_step_m| DenseLevel { decay, rotation_step_deg, translation_step_m };
+        DenseConfig {
+            enabled: true,
+            gamma: 0.5,
+            min_jump_m: 0.3,
+            min_jump_ratio: 0.05,
+            max_jump_m: 10.0,
+            min_range_m: 2.0,
+            max_range_m: 60.0,
+            min_intensity_jump: 20.0,
+            intensity_scale: 50.0,
+            intensity_weight: 4.0,
+            continuity_ratio: 0.03,
+            blur_px: 1.0,
+            alpha: 1.0 / 3.0,
+            levels: vec![
+                l(0.99, 1.0, 0.0),
+                l(0.98, 0.5, 0.0),
+                l(0.95, 0.2, 0.02),
+                l(0.9, 0.1, 0.01),
+                l(0.8, 0.05, 0.005),
+                l(0.8, 0.02, 0.002),
+            ],
+            max_moves: 40,
+            background_reach: 3.0,
+            translation: false,
+            translation_along_axis: false,
+            grid_deg: 3.0,
+            grid_step_deg: 0.5,
+            starts: 5,
+            agree_deg: 0.1,
+            agree_m: 0.01,
+        }
+    }
+}
+
 /// All of `config/calib.toml`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -282,6 +376,7 @@ pub struct CalibConfig {
     pub geometric: GeometricConfig,
     pub intensity: IntensityConfig,
     pub rings: RingConfig,
+    pub dense: DenseConfig,
     pub image: ImageConfig,
     pub solver: SolverConfig,
     pub online: OnlineConfig,
@@ -341,6 +436,43 @@ impl CalibConfig {
         pos("rings.intensity_jump", r.intensity_jump)?;
         pos("rings.max_range_m", r.max_range_m)?;
         pos("rings.min_linearity", r.min_linearity)?;
+        let d = &self.dense;
+        pos("dense.gamma", d.gamma)?;
+        pos("dense.max_jump_m", d.max_jump_m)?;
+        pos("dense.max_range_m", d.max_range_m)?;
+        pos("dense.intensity_scale", d.intensity_scale)?;
+        pos("dense.agree_deg", d.agree_deg)?;
+        pos("dense.agree_m", d.agree_m)?;
+        let nonneg = |key: &str, v: f64| -> Result<(), CalibError> {
+            if v.is_finite() && v >= 0.0 { Ok(()) } else { Err(err(key, format!("{v} must be >= 0"))) }
+        };
+        nonneg("dense.min_jump_m", d.min_jump_m)?;
+        nonneg("dense.intensity_weight", d.intensity_weight)?;
+        nonneg("dense.blur_px", d.blur_px)?;
+        nonneg("dense.background_reach", d.background_reach)?;
+        nonneg("dense.grid_deg", d.grid_deg)?;
+        nonneg("dense.grid_step_deg", d.grid_step_deg)?;
+        if !(0.0..=1.0).contains(&d.alpha) {
+            return Err(err("dense.alpha", format!("{} must be in [0, 1]", d.alpha)));
+        }
+        if d.starts < 1 {
+            return Err(err("dense.starts", format!("{} must be >= 1", d.starts)));
+        }
+        if d.levels.is_empty() {
+            return Err(err("dense.levels", "must hold at least one level".to_string()));
+        }
+        for (i, l) in d.levels.iter().enumerate() {
+            let ok = l.decay > 0.0 && l.decay < 1.0 && l.rotation_step_deg > 0.0 && l.translation_step_m >= 0.0;
+            if !ok {
+                return Err(err(
+                    &format!("dense.levels[{i}]"),
+                    format!(
+                        "need 0 < decay ({}) < 1, rotation_step_deg ({}) > 0, translation_step_m ({}) >= 0",
+                        l.decay, l.rotation_step_deg, l.translation_step_m
+                    ),
+                ));
+            }
+        }
         let m = &self.image;
         pos("image.sigma_px", m.sigma_px)?;
         if !(m.canny_low > 0.0 && m.canny_low <= m.canny_high) {

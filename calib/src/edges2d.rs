@@ -209,11 +209,13 @@ pub fn canny(
 }
 
 /// The camera image's edges, ready for matching: sub-pixel points and tangents, and a distance map (pixels to the
-/// nearest edge pixel, 3-4 chamfer) for the rotation search.
+/// nearest edge pixel, 3-4 chamfer) for the rotation search, and the grey image itself (the dense mode scores
+/// against its gradients, [`crate::dense`]).
 #[derive(Debug, Clone)]
 pub struct ImageEdges {
     pub map: EdgeMap,
     pub distance: Vec<f32>,
+    pub gray: Gray,
 }
 
 /// Edges of a grey image; an error when the image has too few to calibrate against.
@@ -236,7 +238,7 @@ pub fn detect_image_edges(gray: &Gray, cfg: &ImageConfig) -> Result<ImageEdges, 
         });
     }
     let distance = chamfer(&map.mask, gray.width, gray.height);
-    Ok(ImageEdges { map, distance })
+    Ok(ImageEdges { map, distance, gray: gray.clone() })
 }
 
 /// 3-4 chamfer distance transform (pixels) to the nearest `true`.

@@ -56,6 +56,9 @@ pub struct LidarFeatures {
     pub rings: usize,
     /// A thinned copy of the cloud for the camera-side occlusion test.
     pub occluders: Vec<Point3<f32>>,
+    /// Ring clouds with `dense.enabled`: the weighted depth and intensity steps the dense mode scores
+    /// ([`crate::dense`]); empty otherwise (the point-to-line solver runs).
+    pub dense: Vec<crate::dense::DensePoint>,
 }
 
 type Key = (i32, i32, i32);
@@ -99,10 +102,20 @@ pub fn extract_features(cloud: &Cloud, cfg: &CalibConfig, with_intensity: bool) 
                     reason: format!("no edges in {} points along {} rings", pts.len(), rings.len()),
                 });
             }
+            let dense = if cfg.dense.enabled {
+                let mut d = cfg.dense.clone();
+                if !with_intensity {
+                    d.intensity_weight = 0.0;
+                }
+                crate::dense::ring_discontinuities(cloud, &rings, &d)
+            } else {
+                Vec::new()
+            };
             return Ok(LidarFeatures {
                 geometric,
                 intensity: edges.len() - geometric,
                 rings: rings.len(),
+                dense,
                 edges,
                 occluders: pts.iter().map(|p| p.cast::<f32>()).collect(),
                 ..Default::default()

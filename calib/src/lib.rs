@@ -5,13 +5,16 @@
 //! intensity edges from per-plane virtual intensity images, Eq. 1–4; for one frame of a spinning LiDAR, depth and
 //! intensity jumps along its rings, [`rings`]); image edges (Canny with sub-pixel positions and
 //! contour-length filtering); matching and solving (point-to-line residuals, Eq. 5–6, Levenberg–Marquardt on SE(3)
-//! with a robust loss, coarse-to-fine gates and a rotation search); and the online recalibrator ([`online`]).
+//! with a robust loss, coarse-to-fine gates and a rotation search); for one spinning-LiDAR frame, the dense
+//! correspondence-free score of ring steps against the image's inverse distance transform ([`dense`], rotation
+//! only by default); and the online recalibrator ([`online`]).
 //!
 //! It sees only data (`msgs`) and the robot model (`kinematics`, for the head chain): it must not know the simulator,
 //! the servos or where the data came from, so it can never peek at ground truth.
 
 pub mod cloud;
 pub mod config;
+pub mod dense;
 pub mod edges2d;
 pub mod features;
 pub mod io;

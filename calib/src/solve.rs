@@ -56,17 +56,28 @@ pub struct CalibResult {
     pub starts_agreeing: usize,
     /// Whether the refinement from the initial guess alone reached the result (false: the search rescued it).
     pub init_basin: bool,
-    /// Every start's end: the estimate, its final-gate matches and RMSE (the initial guess's first).
+    /// Every start's end: the estimate, its final-gate matches and RMSE (the dense mode: the matches at the result
+    /// and the start's final score), the initial guess's first.
     pub start_outcomes: Vec<(Isometry3<f64>, usize, f64)>,
-    /// Matching rounds of the chosen start.
+    /// Matching rounds of the chosen start (grid moves in the dense mode).
     pub iterations: usize,
     pub seconds: f64,
+    /// "edges": point-to-line matching (Eq. 5–6, LM); "dense": the correspondence-free score of [`crate::dense`]
+    /// (one spinning-LiDAR frame). In the dense mode `rmse_px` and the matches are the point-to-line statistics
+    /// of the ring edges at the result, for comparison (they were not optimised), and the covariance is NaN.
+    pub method: &'static str,
+    /// Whether the translation was estimated (false: kept from the initial guess, rotated with the camera).
+    pub translation_estimated: bool,
 }
 
 impl CalibResult {
     /// 1σ of the rotation (deg, about camera x, y, z) and translation (m).
     pub fn sigmas(&self) -> ([f64; 3], [f64; 3]) {
-        let s = |i: usize| self.covariance[(i, i)].max(0.0).sqrt();
+        // NaN (no covariance, the dense mode) stays NaN rather than reading as a perfect 0.
+        let s = |i: usize| {
+            let v = self.covariance[(i, i)];
+            if v.is_nan() { f64::NAN } else { v.max(0.0).sqrt() }
+        };
         ([s(0).to_degrees(), s(1).to_degrees(), s(2).to_degrees()], [s(3), s(4), s(5)])
     }
 }
@@ -520,6 +531,9 @@ pub fn calibrate_with_features(
     }
     let index = EdgeIndex::new(edges);
     let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
+    if cfg.dense.enabled && !features.dense.is_empty() {
+        return calibrate_dense(features, edges, &index, &proj, init, cfg, progress, start);
+    }
     // Starts: the initial guess, then the best distinct cells of the coarse pose search.
     let mut starts = vec![*init];
     let mut searched = false;
@@ -592,6 +606,88 @@ pub fn calibrate_with_features(
         start_outcomes,
         iterations: best.iterations,
         seconds: start.elapsed().as_secs_f64(),
+        method: "edges",
+        translation_estimated: true,
+    })
+}
+
+/// The dense mode for one spinning-LiDAR frame ([`crate::dense`]): the score's grid search from the guess and
+/// the best cells of a rotation grid; `converged` needs the winner at a strict local maximum of the finest map
+/// and ≥ `solver.min_agreeing` starts ending within `dense.agree_deg`/`dense.agree_m` of it.
+// The arguments are the shared state of `calibrate_with_features`, passed on rather than rebuilt.
+#[allow(clippy::too_many_arguments)]
+fn calibrate_dense(
+    features: &LidarFeatures,
+    edges: &ImageEdges,
+    index: &EdgeIndex,
+    proj: &Projector,
+    init: &Isometry3<f64>,
+    cfg: &CalibConfig,
+    progress: &(dyn Fn(&str, f64) + Sync),
+    start: Instant,
+) -> Result<CalibResult, CalibError> {
+    let (s, d) = (&cfg.solver, &cfg.dense);
+    progress("dense edge map", 0.2);
+    let image = crate::dense::DenseImage::new(&edges.gray, d);
+    let problem = crate::dense::DenseProblem::new(&features.dense, &image, &proj.c, init, d);
+    if problem.points.len() < s.min_matches {
+        return Err(CalibError::NoOverlap {
+            reason: format!(
+                "it puts {} of {} weighted ring steps near the {}×{} image (need ≥ {})",
+                problem.points.len(),
+                features.dense.len(),
+                proj.c.width,
+                proj.c.height,
+                s.min_matches
+            ),
+        });
+    }
+    progress("dense search", 0.4);
+    let sol = problem.solve(init);
+    let best = &sol.outcomes[sol.best];
+    let t = best.t;
+    let gate = *s.thresholds_px.last().unwrap_or(&2.0);
+    let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
+    let m = find_matches(&features.edges, &t, proj, index, s, gate, occl);
+    // The point-to-line RMSE of the few ring edges that find a line at the last gate is reported for comparison;
+    // their covariance would claim a precision the score does not have, so there is none (NaN).
+    let rmse = statistics(&m, &t, proj, s).1;
+    let covariance = Matrix6::from_element(f64::NAN);
+    let in_view = features
+        .edges
+        .iter()
+        .filter(|e| proj.project(&(t * e.p).coords).is_some_and(|uv| proj.inside(&uv, 1.0)))
+        .count();
+    let mg = m.iter().filter(|x| x.kind == EdgeKind::Geometric).count();
+    let need = s.min_agreeing.min(sol.outcomes.len());
+    let agree0 = {
+        let o = &sol.outcomes[0].t;
+        o.rotation.angle_to(&t.rotation).to_degrees() <= d.agree_deg
+            && (o.translation.vector - t.translation.vector).norm() <= d.agree_m
+    };
+    progress("done", 1.0);
+    Ok(CalibResult {
+        t_camera_lidar: t,
+        converged: best.peak_share >= 1.0 && sol.agreeing >= need,
+        rmse_px: rmse,
+        matched_points: m.len(),
+        matched_geometric: mg,
+        matched_intensity: m.len() - mg,
+        inlier_share: m.len() as f64 / in_view.max(1) as f64,
+        lidar_edges: features.edges.len(),
+        geometric_edges: features.geometric,
+        intensity_edges: features.intensity,
+        image_edges: edges.map.points.len(),
+        covariance,
+        rotation_searched: sol.outcomes.len() > 1,
+        starts: sol.outcomes.len(),
+        starts_agreeing: sol.agreeing,
+        init_basin: agree0,
+        start_outcomes: sol.outcomes.iter().map(|o| (o.t, m.len(), o.score)).collect(),
+        iterations: best.moves,
+        seconds: start.elapsed().as_secs_f64(),
+        method: "dense",
+        translation_estimated: d.translation,
     })
 }
 

@@ -123,6 +123,9 @@ fn calibrates_a_synthetic_scene_and_writes_yaml_json_and_overlay() {
     let j: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
     eprintln!("{j}");
     assert_eq!(j["converged"], true);
+    // A Mid-70 scene has no rings: point-to-line matching, all six DOF.
+    assert_eq!(j["method"], "edges");
+    assert_eq!(j["translation_estimated"], true);
     for key in ["reprojection_rmse_px", "matched_points", "rotation_change_deg", "translation_change_m", "seconds"] {
         assert!(j[key].is_number(), "{key} missing in {j}");
     }
@@ -233,4 +236,73 @@ fn unreadable_inputs_name_the_file() {
         ],
         "/nonexistent/cloud.pcd",
     );
+}
+
+/// The real auto pair of OpenCalib (one 64-ring spinning-LiDAR frame, 1920×1200): the CLI picks the dense mode
+/// for a ring cloud, brings a 2°/5 cm start's rotation back within 0.3° of the toolbox's reference and says that
+/// the translation was kept (one frame does not observe it at the centimetre level).
+#[test]
+fn a_real_spinning_lidar_frame_calibrates_its_rotation_from_the_cli() {
+    let dir = humanoid_tests::shared_dir().join("data/pjlab_lidar2camera_auto");
+    let json = |name: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join(name)).expect("json")).expect("json")
+    };
+    let k = json("center_camera-intrinsic.json");
+    let k = &k["center_camera-intrinsic"]["param"];
+    let f = |r: usize, c: usize| k["cam_K"]["data"][r][c].as_f64().expect("K");
+    let mut distortion = [0.0; 5];
+    for (d, v) in distortion.iter_mut().zip(k["cam_dist"]["data"][0].as_array().expect("dist")) {
+        *d = v.as_f64().expect("f64");
+    }
+    let cam = msgs::CameraIntrinsics {
+        width: 1920,
+        height: 1200,
+        fx: f(0, 0),
+        fy: f(1, 1),
+        cx: f(0, 2),
+        cy: f(1, 2),
+        distortion,
+    };
+    let e = json("top_center_lidar-to-center_camera-extrinsic.json");
+    let m = &e["top_center_lidar-to-center_camera-extrinsic"]["param"]["sensor_calib"]["data"];
+    let g = |r: usize, c: usize| m[r][c].as_f64().expect("T");
+    let r = nalgebra::Matrix3::new(g(0, 0), g(0, 1), g(0, 2), g(1, 0), g(1, 1), g(1, 2), g(2, 0), g(2, 1), g(2, 2));
+    let reference = Isometry3::from_parts(
+        Translation3::new(g(0, 3), g(1, 3), g(2, 3)),
+        UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix(&r)),
+    );
+    let dr = UnitQuaternion::from_scaled_axis(Vector3::new(1.0, -1.0, 0.5).normalize() * 2f64.to_radians());
+    let shift = Vector3::new(0.03, -0.03, 0.025).normalize() * 0.05;
+    let init = Isometry3::from_parts((reference.translation.vector + shift).into(), dr * reference.rotation);
+    let tmp = tempfile::tempdir().expect("tmp");
+    let path = |n: &str| tmp.path().join(n).to_string_lossy().into_owned();
+    std::fs::write(path("cam.yaml"), io::camera_yaml(&cam, "center_camera")).expect("yaml");
+    std::fs::write(path("init.yaml"), io::extrinsic_yaml(&init, "reference turned by 2°, moved by 5 cm"))
+        .expect("yaml");
+    let o = humanoid(&[
+        "calib",
+        "lidar-camera",
+        "--cloud",
+        &dir.join("calib.pcd").to_string_lossy(),
+        "--image",
+        &dir.join("calib.png").to_string_lossy(),
+        "--intrinsics",
+        &path("cam.yaml"),
+        "--init",
+        &path("init.yaml"),
+        "--out",
+        &path("out.yaml"),
+        "--json",
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}\n{stdout}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_str(stdout.trim()).expect("one JSON object");
+    eprintln!("{j}");
+    assert_eq!(j["method"], "dense");
+    assert_eq!(j["translation_estimated"], false);
+    assert_eq!(j["converged"], true);
+    let t = io::read_extrinsic(Path::new(&path("out.yaml"))).expect("output parses");
+    let er = t.rotation.angle_to(&reference.rotation).to_degrees();
+    eprintln!("rotation {er:.3}° from the reference");
+    assert!(er <= 0.3, "{er}° from the reference");
 }

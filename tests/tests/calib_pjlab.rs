@@ -1,13 +1,15 @@
 //! Real data: OpenCalib's LiDAR–camera pairs (../shared/data/pjlab_lidar2camera_*): the PCD readers (ascii and
-//! binary_compressed/LZF) and the camera model against the toolbox's reference extrinsic, and the ring features of
-//! one spinning-LiDAR frame. (Calibrating these pairs from a perturbed start does not reach the issue's 0.3°/3 cm
-//! yet: see the issue report.)
+//! binary_compressed/LZF) and the camera model against the toolbox's reference extrinsic, and the dense
+//! (correspondence-free) calibration of one spinning-LiDAR frame on both pairs. From the reference turned by 2° and
+//! moved by 5 cm it brings the ROTATION back within the issue's 0.3° on the auto pair; the translation is not
+//! estimated from one frame (a 3 cm shift moves the median edge by ≈2 px there, asserted below), so the issue's
+//! 3 cm is not met: see the issue report.
 
 use std::path::{Path, PathBuf};
 
 use calib::io;
 use msgs::CameraIntrinsics;
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).expect("json file")).expect("json")
@@ -67,84 +69,187 @@ fn real_clouds_read_in_every_pcd_encoding() {
     }
 }
 
-/// One frame of the spinning LiDAR: ring features (depth-discontinuity and intensity jumps along the 64 rings) are
-/// found and matched, but from the reference perturbed by 2° and 5 cm the issue's 0.3°/3 cm is NOT reached yet
-/// (≈500 edge points fall into the image; the solve ends 0.5–4° off). Asserted is what holds: the rings and edges are
-/// found, and no start that ends off by more than 0.3°/3 cm is reported as converged (no false convergence on real
-/// data either).
-#[test]
-fn a_spinning_lidar_frame_gives_ring_edges_and_no_false_convergence() {
-    let dir = data("pjlab_lidar2camera_auto");
-    let cloud = io::read_cloud(&dir.join("calib.pcd")).expect("cloud");
-    let image = io::read_image(&dir.join("calib.png")).expect("image");
+/// The manual pair's reference: the toolbox README's tuned value (see ../shared/data/README.md).
+fn manual_tuned() -> Isometry3<f64> {
+    let r =
+        Matrix3::new(0.0121008, -0.999863, -0.0112902, 0.0133341, 0.0114512, -0.999846, 0.999838, 0.0119484, 0.0134707);
+    let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
+    Isometry3::from_parts(Translation3::new(0.0134153, -0.352602, -0.575013), rot)
+}
+
+struct Pair {
+    features: calib::LidarFeatures,
+    edges: calib::ImageEdges,
+    cam: CameraIntrinsics,
+    reference: Isometry3<f64>,
+}
+
+fn pair(auto: bool, cfg: &calib::CalibConfig) -> Pair {
+    let dir = data(if auto { "pjlab_lidar2camera_auto" } else { "pjlab_lidar2camera_manual" });
+    let cloud = io::read_cloud(&dir.join(if auto { "calib.pcd" } else { "0.pcd" })).expect("cloud");
+    let image = io::read_image(&dir.join(if auto { "calib.png" } else { "0.png" })).expect("image");
     let gray = io::Gray::from_image(&image).expect("rgb");
     let cam = intrinsics(&dir, image.width, image.height);
-    let reference = reference(&dir);
-    // A 1920×1200 outdoor image: coarser gates, a stronger blur and higher Canny thresholds against foliage.
-    let mut cfg = calib::CalibConfig::default();
-    cfg.solver.thresholds_px = vec![40.0, 20.0, 10.0, 5.0, 3.0];
-    cfg.solver.k_neighbors = 7;
-    cfg.solver.max_line_ratio = 0.3;
-    cfg.solver.max_direction_deg = 40.0;
-    cfg.image.sigma_px = 2.0;
-    cfg.image.canny_low = 40.0;
-    cfg.image.canny_high = 100.0;
-    cfg.image.min_contour_px = 40;
-    let features = calib::extract_features(&cloud, &cfg, true).expect("features");
+    let reference = if auto { reference(&dir) } else { manual_tuned() };
+    let features = calib::extract_features(&cloud, cfg, true).expect("features");
     let edges = calib::detect_image_edges(&gray, &cfg.image).expect("image edges");
-    let proj = calib::solve::Projector::new(&cam);
-    let in_view = features
-        .edges
-        .iter()
-        .filter(|e| proj.project(&(reference * e.p).coords).is_some_and(|uv| proj.inside(&uv, 0.0)))
-        .count();
-    eprintln!(
-        "{} rings: {} depth-discontinuity + {} intensity edge points ({in_view} in the image); {} image edge points",
-        features.rings,
-        features.geometric,
-        features.intensity,
-        edges.map.points.len()
-    );
-    assert!((32..=128).contains(&features.rings), "{} rings", features.rings);
-    assert!(features.geometric > 1000 && features.intensity > 300 && in_view > 300, "too few ring edges");
-    let err = |t: &Isometry3<f64>| {
-        (
-            t.rotation.angle_to(&reference.rotation).to_degrees(),
-            (t.translation.vector - reference.translation.vector).norm(),
-        )
-    };
-    let quiet = |_: &str, _: f64| {};
-    for (k, (axis, shift)) in [
-        (nalgebra::Vector3::new(1.0, -1.0, 0.5), nalgebra::Vector3::new(0.03, -0.03, 0.025)),
-        (nalgebra::Vector3::new(-0.3, 0.2, 1.0), nalgebra::Vector3::new(-0.04, 0.0, 0.03)),
-        (nalgebra::Vector3::new(0.1, 1.0, -0.4), nalgebra::Vector3::new(0.0, 0.045, -0.02)),
+    Pair { features, edges, cam, reference }
+}
+
+fn err(t: &Isometry3<f64>, reference: &Isometry3<f64>) -> (f64, f64) {
+    (
+        t.rotation.angle_to(&reference.rotation).to_degrees(),
+        (t.translation.vector - reference.translation.vector).norm(),
+    )
+}
+
+/// The reference turned by 2° about `axis` and moved by 5 cm along `shift` (fixed directions, no randomness).
+fn perturbed(reference: &Isometry3<f64>, axis: Vector3<f64>, shift: Vector3<f64>) -> Isometry3<f64> {
+    let dr = UnitQuaternion::from_scaled_axis(axis.normalize() * 2f64.to_radians());
+    Isometry3::from_parts((reference.translation.vector + shift.normalize() * 0.05).into(), dr * reference.rotation)
+}
+
+fn trials() -> [(Vector3<f64>, Vector3<f64>); 4] {
+    [
+        (Vector3::new(1.0, -1.0, 0.5), Vector3::new(0.03, -0.03, 0.025)),
+        (Vector3::new(-0.3, 0.2, 1.0), Vector3::new(-0.04, 0.0, 0.03)),
+        (Vector3::new(0.1, 1.0, -0.4), Vector3::new(0.0, 0.045, -0.02)),
+        (Vector3::new(-1.0, -0.2, -0.3), Vector3::new(-0.02, -0.04, -0.03)),
     ]
-    .into_iter()
-    .enumerate()
-    {
-        let dr = UnitQuaternion::from_scaled_axis(axis.normalize() * 2f64.to_radians());
-        let init = Isometry3::from_parts(
-            (reference.translation.vector + shift.normalize() * 0.05).into(),
-            dr * reference.rotation,
-        );
-        match calib::calibrate_with_features(&features, &edges, &cam, &init, &cfg, &quiet) {
-            Ok(r) => {
-                let (er, et) = err(&r.t_camera_lidar);
-                eprintln!(
-                    "start {k}: {er:.3}° {:.1} cm, RMSE {:.3} px, {} matched, converged {} ({} of {} starts agree)",
-                    et * 100.0,
-                    r.rmse_px,
-                    r.matched_points,
-                    r.converged,
-                    r.starts_agreeing,
-                    r.starts
-                );
-                assert!(
-                    !r.converged || (er <= 0.3 && et <= 0.03),
-                    "start {k}: reported converged {er:.2}° {et:.3} m off"
-                );
-            }
-            Err(e) => eprintln!("start {k}: {e}"),
-        }
+}
+
+/// Pixel motion (median over the weighted ring steps in view at the reference) of a turn and of a shift along each
+/// camera axis.
+fn median_motion(p: &Pair, turn_deg: f64, shift_m: f64) -> ([f64; 3], [f64; 3]) {
+    let proj = calib::solve::Projector::new(&p.cam);
+    let pts: Vec<(Vector3<f64>, nalgebra::Vector2<f64>)> = p
+        .features
+        .dense
+        .iter()
+        .filter_map(|d| {
+            let pc = (p.reference * d.p).coords;
+            proj.project(&pc).filter(|uv| proj.inside(uv, 0.0)).map(|uv| (pc, uv))
+        })
+        .collect();
+    let median = |f: &dyn Fn(&Vector3<f64>) -> Vector3<f64>| {
+        let mut m: Vec<f64> = pts.iter().filter_map(|(pc, uv)| proj.project(&f(pc)).map(|q| (q - uv).norm())).collect();
+        m.sort_by(f64::total_cmp);
+        m.get(m.len() / 2).copied().unwrap_or(0.0)
+    };
+    let mut rot = [0.0; 3];
+    let mut tr = [0.0; 3];
+    for ax in 0..3 {
+        let mut w = Vector3::zeros();
+        w[ax] = turn_deg.to_radians();
+        let q = UnitQuaternion::from_scaled_axis(w);
+        rot[ax] = median(&|pc| q * pc);
+        tr[ax] = median(&|pc| pc + w.normalize() * shift_m);
     }
+    (rot, tr)
+}
+
+/// The auto pair (one frame of a 64-ring spinning LiDAR, 1920×1200): the dense score (depth and paint steps along
+/// the rings against the image's inverse distance transform) stays at the reference when started there, and from
+/// the reference turned by 2° and moved by 5 cm (4 fixed directions) brings the rotation back within the issue's
+/// 0.3°, `converged`. The translation is held (the default, `dense.translation = false`): one frame leaves it
+/// unobservable at the 3 cm level (a 3 cm shift moves the median step 2–3 px, a 0.3° turn 11 px), so the 5 cm stays
+/// — the issue's 3 cm is NOT met.
+#[test]
+fn a_spinning_lidar_frame_calibrates_its_rotation_densely() {
+    let cfg = calib::CalibConfig::default();
+    let p = pair(true, &cfg);
+    let f = &p.features;
+    let in_view = median_motion(&p, 0.3, 0.03);
+    eprintln!(
+        "{} rings: {} depth + {} intensity ring edges, {} weighted steps; median pixel motion of 0.3° turns {:.1?}, \
+         of 3 cm shifts {:.1?} (camera x, y, z)",
+        f.rings,
+        f.geometric,
+        f.intensity,
+        f.dense.len(),
+        in_view.0,
+        in_view.1
+    );
+    assert!((32..=128).contains(&f.rings), "{} rings", f.rings);
+    assert!(f.geometric > 1000 && f.intensity > 300 && f.dense.len() > 5000, "too few ring features");
+    // Why the translation is held: across the optical axis 3 cm moves the median step less than a third of what
+    // 0.3° does, and along it (z) under a pixel.
+    assert!(in_view.1.iter().all(|m| *m < 0.35 * in_view.0[0].min(in_view.0[1])) && in_view.1[2] < 1.5);
+    let quiet = |_: &str, _: f64| {};
+    let r = calib::calibrate_with_features(f, &p.edges, &p.cam, &p.reference, &cfg, &quiet).expect("from reference");
+    let (er, et) = err(&r.t_camera_lidar, &p.reference);
+    eprintln!(
+        "from the reference: {er:.3}° {:.1} cm, converged {} ({} of {} starts agree), {:.2} s",
+        et * 100.0,
+        r.converged,
+        r.starts_agreeing,
+        r.starts,
+        r.seconds
+    );
+    assert_eq!(r.method, "dense");
+    assert!(!r.translation_estimated);
+    assert!(er <= 0.3 && et <= 0.005 && r.converged, "the reference is left: {er:.3}° {et:.4} m");
+    let mut converged = 0;
+    for (k, (axis, shift)) in trials().into_iter().enumerate() {
+        let init = perturbed(&p.reference, axis, shift);
+        let r = calib::calibrate_with_features(f, &p.edges, &p.cam, &init, &cfg, &quiet).expect("calibrate");
+        let (er, et) = err(&r.t_camera_lidar, &p.reference);
+        eprintln!(
+            "trial {k}: {er:.3}° {:.1} cm (start 2°, 5 cm), converged {} ({} of {} starts agree), point-to-line \
+             RMSE {:.2} px over {} matches, {:.2} s",
+            et * 100.0,
+            r.converged,
+            r.starts_agreeing,
+            r.starts,
+            r.rmse_px,
+            r.matched_points,
+            r.seconds
+        );
+        assert!(er <= 0.3, "trial {k}: rotation {er:.3}° off");
+        // The held translation: the start's, turned with the camera about its centre (≤ 2° of a 0.7 m lever).
+        assert!((et - 0.05).abs() <= 0.03, "trial {k}: translation {et:.3} m off");
+        converged += usize::from(r.converged);
+    }
+    assert!(converged >= 3, "{converged} of 4 trials converged");
+}
+
+/// The manual pair (no ring field: rings from the elevations; its reference is the toolbox README's hand-tuned
+/// value). The dense score's own peak, searched from that value, lies ≈0.35° from it (mostly roll about the optical
+/// axis), so the issue's 0.3° is not met against it. Asserted: the search's basin — from 2°/5 cm every converged
+/// trial ends within 0.15° of the search started at the tuned rotation with the trial's (held) translation (the
+/// score's top is a plateau: separate searches end up to ≈0.1° apart) — and all trials end within 0.5° of the
+/// tuned value.
+#[test]
+fn the_manual_pair_converges_to_the_scores_peak() {
+    let cfg = calib::CalibConfig::default();
+    let p = pair(false, &cfg);
+    assert!((32..=128).contains(&p.features.rings) && !p.features.dense.is_empty(), "{} rings", p.features.rings);
+    let quiet = |_: &str, _: f64| {};
+    let solve = |init: &Isometry3<f64>| {
+        calib::calibrate_with_features(&p.features, &p.edges, &p.cam, init, &cfg, &quiet).expect("calibrate")
+    };
+    let at_ref = solve(&p.reference);
+    let (er, et) = err(&at_ref.t_camera_lidar, &p.reference);
+    eprintln!("manual, from the tuned value: {er:.3}° {:.1} cm, converged {}", et * 100.0, at_ref.converged);
+    assert!(er <= 0.5);
+    let mut converged = 0;
+    for (k, (axis, shift)) in trials().into_iter().enumerate() {
+        let init = perturbed(&p.reference, axis, shift);
+        let r = solve(&init);
+        let peak = solve(&Isometry3::from_parts(init.translation, p.reference.rotation));
+        let (er, et) = err(&r.t_camera_lidar, &p.reference);
+        let ep = r.t_camera_lidar.rotation.angle_to(&peak.t_camera_lidar.rotation).to_degrees();
+        eprintln!(
+            "manual trial {k}: {er:.3}° {:.1} cm from the tuned value, {ep:.3}° from the peak at its translation, \
+             converged {} ({} of {} agree)",
+            et * 100.0,
+            r.converged,
+            r.starts_agreeing,
+            r.starts
+        );
+        assert!(er <= 0.5, "trial {k}: {er:.3}° off");
+        assert!(!r.converged || ep <= 0.15, "trial {k}: converged {ep:.3}° from the peak");
+        converged += usize::from(r.converged);
+    }
+    assert!(converged >= 2, "{converged} of 4 trials converged");
 }

@@ -199,6 +199,8 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         let q = r.t_camera_lidar.rotation.quaternion();
         let j = serde_json::json!({
             "converged": r.converged,
+            "method": r.method,
+            "translation_estimated": r.translation_estimated,
             "reprojection_rmse_px": r.rmse_px,
             "rmse_gate_px": cfg.solver.thresholds_px.last(),
             "matched_points": r.matched_points,
@@ -222,6 +224,12 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         });
         println!("{j}");
     } else {
+        if r.method == "dense" {
+            println!(
+                "method: dense score over the ring steps{}; the RMSE is the ring edges' at the result, no covariance (NaN)",
+                if r.translation_estimated { "" } else { " (rotation only: the translation is kept from --init)" }
+            );
+        }
         println!(
             "converged: {}\nRMSE {:.3} px over {} matched points ({} geometric, {} intensity)\n\
              change from --init: {:.3}° and {:.4} m\n1σ: rotation {:.4}/{:.4}/{:.4}°, translation {:.4}/{:.4}/{:.4} m\n\
