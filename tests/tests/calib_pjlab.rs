@@ -2,8 +2,9 @@
 //! binary_compressed/LZF) and the camera model against the toolbox's reference extrinsic, and the dense
 //! (correspondence-free) calibration of one spinning-LiDAR frame on both pairs. From the reference turned by 2° and
 //! moved by 5 cm it brings the ROTATION back within the issue's 0.3° on the auto pair; the translation is not
-//! estimated from one frame (a 3 cm shift moves the median edge by ≈2 px there, asserted below), so the issue's
-//! 3 cm is not met: see the issue report.
+//! estimated from one frame (a 3 cm shift moves the median edge by ≈2 px there, and the score's own translation
+//! peak, with the rotation re-optimised, lies ≥ 5 cm from the reference: both asserted below), so the issue's 3 cm
+//! is not met: see the issue report.
 
 use std::path::{Path, PathBuf};
 
@@ -252,4 +253,82 @@ fn the_manual_pair_converges_to_the_scores_peak() {
         converged += usize::from(r.converged);
     }
     assert!(converged >= 2, "{converged} of 4 trials converged");
+}
+
+/// Why the translation is held (the measured observability fact behind `dense.translation = false`): on the auto
+/// pair, the score with the rotation re-optimised per candidate translation (the rotation hill-climb on the finest
+/// three levels, started at the reference rotation) is profiled over camera-frame shifts. A 0.3° turn costs the
+/// score many times what a 2 cm shift does (the rotation absorbs most of a shift: far points see it as a turn),
+/// only the vertical axis (camera y) peaks within 2 cm of the reference, and over the x–z plane (across and along
+/// the optical axis) the score's own peak lies ≥ 5 cm from the reference, by a gain well above the noise between
+/// restarts from nearby rotations — so searching the translation would move it away, not towards the 3 cm floor.
+#[test]
+fn one_frame_does_not_peak_the_translation_at_the_reference() {
+    let mut cfg = calib::CalibConfig::default();
+    let p = pair(true, &cfg);
+    cfg.dense.translation = false;
+    let n = cfg.dense.levels.len();
+    cfg.dense.levels = cfg.dense.levels[n.saturating_sub(3)..].to_vec();
+    let image = calib::dense::DenseImage::new(&p.edges.gray, &cfg.dense);
+    let prob = calib::dense::DenseProblem::new(&p.features.dense, &image, &p.cam, &p.reference, &cfg.dense);
+    let at = |off: Vector3<f64>, rot: UnitQuaternion<f64>| {
+        prob.search(&Isometry3::from_parts((p.reference.translation.vector + off).into(), rot))
+    };
+    let peak = at(Vector3::zeros(), p.reference.rotation);
+    let s0 = peak.score;
+    let turn = |ax: usize, deg: f64| {
+        let mut w = Vector3::zeros();
+        w[ax] = deg.to_radians();
+        UnitQuaternion::from_scaled_axis(w)
+    };
+    // Noise: the same translation, the search started 0.1° about each axis from the reference rotation.
+    let restarts: Vec<f64> =
+        (0..6).map(|k| at(Vector3::zeros(), turn(k / 2, [-0.1, 0.1][k % 2]) * p.reference.rotation).score).collect();
+    let mean = restarts.iter().sum::<f64>() / 6.0;
+    let noise = (restarts.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / 6.0).sqrt();
+    // The rotation's contrast: the mean drop 0.3° either way about each axis from the peak (not re-optimised).
+    let turn_drop = (0..6)
+        .map(|k| {
+            let t = Isometry3::from_parts(peak.t.translation, turn(k / 2, [-0.3, 0.3][k % 2]) * peak.t.rotation);
+            s0 - prob.score_at(&t, usize::MAX)
+        })
+        .sum::<f64>()
+        / 6.0;
+    let mut profiles = [[0.0; 5]; 3];
+    for (ax, prof) in profiles.iter_mut().enumerate() {
+        for (k, s) in prof.iter_mut().enumerate() {
+            let mut off = Vector3::zeros();
+            off[ax] = (k as f64 - 2.0) * 0.02;
+            *s = if k == 2 { s0 } else { at(off, p.reference.rotation).score } - s0;
+        }
+    }
+    let shift_change = profiles.iter().map(|pr| pr[1].abs().max(pr[3].abs())).fold(0.0, f64::max);
+    let argmax =
+        |pr: &[f64; 5]| (0..5).max_by(|&a, &b| pr[a].total_cmp(&pr[b])).map_or(0.0, |k| (k as f64 - 2.0) * 0.02);
+    let mut best = (f64::MIN, Vector3::zeros());
+    for i in -2..=5 {
+        for j in -3..=2 {
+            let off = Vector3::new(f64::from(i) * 0.02, 0.0, f64::from(j) * 0.02);
+            let s = if i == 0 && j == 0 { s0 } else { at(off, p.reference.rotation).score };
+            if s > best.0 {
+                best = (s, off);
+            }
+        }
+    }
+    eprintln!(
+        "{} weighted steps in reach; score {s0:.0} at the reference, restart noise sd {noise:.1}; a 0.3° turn costs \
+         {turn_drop:.0}, a 2 cm shift changes it by ≤ {shift_change:.0}; profiles at −4, −2, 0, +2, +4 cm along \
+         camera x {:.0?}, y {:.0?}, z {:.0?}; the x–z peak at ({:+.0}, {:+.0}) cm, +{:.0} over the reference",
+        prob.points.len(),
+        profiles[0],
+        profiles[1],
+        profiles[2],
+        best.1.x * 100.0,
+        best.1.z * 100.0,
+        best.0 - s0
+    );
+    assert!(turn_drop > 5.0 * shift_change, "a turn {turn_drop:.0} vs a shift {shift_change:.0}");
+    assert!(argmax(&profiles[1]).abs() <= 0.02, "camera y peaks at {:.2} m", argmax(&profiles[1]));
+    assert!(best.1.norm() >= 0.05, "the x–z peak {:.3?} m is near the reference", best.1);
+    assert!(best.0 - s0 > 5.0 * noise.max(1.0), "the x–z peak's gain {:.0} is within noise {noise:.1}", best.0 - s0);
 }
