@@ -76,6 +76,9 @@ fn map_writes_ply_heldout_pngs_and_json() {
     assert!(j["gaussians"].as_u64().is_some_and(|g| g > 1000), "{j}");
     assert!(j["table4_s_per_frame"]["total"].as_f64().is_some_and(|t| t > 0.0), "{j}");
     assert!(j["psnr_db"].as_f64().is_some_and(|p| p > 15.0), "{j}");
+    // The final refinement over the keyframes ran (config/gs.toml's default `map.final_iterations`).
+    assert!(j["final_refine_iterations"].as_u64().is_some_and(|n| n > 0), "{j}");
+    assert!(j["ms_final_refine"].as_f64().is_some_and(|v| v > 0.0), "{j}");
 
     let pngs: Vec<_> = std::fs::read_dir(out.join("heldout")).expect("heldout dir").flatten().collect();
     assert_eq!(pngs.len(), 2);

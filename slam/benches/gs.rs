@@ -3,7 +3,7 @@
 //! (slam must not depend on the simulator): a camera 3 m in front of a textured wall over a textured floor, moving
 //! 1.5 cm a frame; `D_real` is the exact depth with 60 % of the pixels dropped (LiDAR-like density). The map is
 //! built from six frames first, then one more frame is tracked and mapped per sample. Run on 2 cores as CI has:
-//! `RAYON_NUM_THREADS=2 cargo bench -p slam --bench gs`.
+//! `RAYON_NUM_THREADS=2 cargo bench -p slam --bench gs`; `GS_BENCH_SIZES=320` (or `640`) runs one size only.
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -55,7 +55,11 @@ fn pose(k: usize) -> Isometry3<f64> {
 
 fn bench(c: &mut Criterion) {
     let cfg = GsConfig::default();
+    let sizes = std::env::var("GS_BENCH_SIZES").unwrap_or_else(|_| "320,640".into());
     for (w, h) in [(320usize, 240usize), (640, 480)] {
+        if !sizes.split(',').any(|s| s.trim() == w.to_string()) {
+            continue;
+        }
         let s = w as f32 / 640.0;
         let cam = PinholeCamera { width: w, height: h, fx: 615.4 * s, fy: 615.7 * s, cx: 320.7 * s, cy: 243.3 * s };
         let mut mapper = Mapper::new(Renderer::new(cam));
@@ -84,5 +88,10 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench);
+criterion_group! {
+    name = benches;
+    // A map update at 640×480 takes seconds: few, short samples.
+    config = Criterion::default().warm_up_time(std::time::Duration::from_secs(1)).measurement_time(std::time::Duration::from_secs(5));
+    targets = bench
+}
 criterion_main!(benches);

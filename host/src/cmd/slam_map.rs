@@ -400,6 +400,8 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
         bail!("no camera frame had a prior pose (odometry not initialised, or --poses does not cover the images)");
     }
 
+    // The final refinement over the keyframes (`map.final_iterations`, 0 = none) before scoring and writing.
+    let ms_final_refine = slam.finish();
     for e in slam.evaluate_heldout() {
         acc.psnr.push(e.psnr_db);
         acc.ssim.extend(e.ssim);
@@ -438,6 +440,8 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
         "ms_odometry_per_frame": ms_odo,
         "ms_tracking_per_frame": ms_track,
         "ms_mapping_per_frame": ms_map,
+        "final_refine_iterations": cfg.map.final_iterations,
+        "ms_final_refine": ms_final_refine,
         "table4_s_per_frame": {
             "lidar_inertial_odometry": ms_odo / 1e3,
             "gradient_tracking": ms_track / 1e3,

@@ -7,7 +7,8 @@
 //!    overlapping most with the current view (overlap: the share of the current frame's back-projected depth that
 //!    lands inside the keyframe's image);
 //! 3. prune nearly transparent (o < τ) and oversized Gaussians;
-//! 4. every n-th mapped frame becomes a keyframe.
+//! 4. every n-th mapped frame becomes a keyframe;
+//! 5. after the sequence, [`Mapper::refine`] optimises over all keyframes in turn (`map.final_iterations`).
 
 use std::time::Instant;
 
@@ -74,7 +75,70 @@ fn map_view_loss(
     loss
 }
 
+/// Adam over every Gaussian parameter, one view per step as `schedule` says (indices into `views`); returns the
+/// first and last loss of the views flagged `true` (the current frame).
+fn optimise(
+    gaussians: &mut Gaussians,
+    renderer: &Renderer,
+    views: &[(&Frame, Isometry3<f64>, bool)],
+    schedule: &[usize],
+    cfg: &GsConfig,
+) -> (f64, f64) {
+    let mc = &cfg.map;
+    let Some((first, _, _)) = views.first() else { return (f64::NAN, f64::NAN) };
+    let n_px = first.camera.pixels();
+    let (mut dl_c, mut dl_d) = (vec![0f32; 3 * n_px], vec![0f32; n_px]);
+    let zero_s = vec![0f32; n_px];
+    let n = gaussians.len();
+    let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
+    let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
+    for &k in schedule {
+        let (view, pose, is_current) = views[k];
+        let out = renderer.render(gaussians, &pose);
+        let loss = map_view_loss(&out, view, cfg, &mut dl_c, &mut dl_d);
+        if is_current {
+            if loss_first.is_nan() {
+                loss_first = loss;
+            }
+            loss_last = loss;
+        }
+        let (mut gr, _) = renderer.backward(gaussians, &out, &dl_c, &dl_d, &zero_s);
+        // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians.
+        if mc.alpha_opacity > 0.0 && n > 0 {
+            let k = mc.alpha_opacity / n as f32;
+            for (i, go) in gr.opacity_logit.iter_mut().enumerate() {
+                let o = sigmoid(gaussians.opacity_logit[i]);
+                *go += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
+            }
+        }
+        let g = &mut *gaussians;
+        a_mean.step(g.means.as_flattened_mut(), gr.means.as_flattened(), mc.lr_means);
+        a_rad.step(&mut g.log_radius, &gr.log_radius, mc.lr_log_radius);
+        a_op.step(&mut g.opacity_logit, &gr.opacity_logit, mc.lr_opacity);
+        a_col.step(g.colors.as_flattened_mut(), gr.colors.as_flattened(), mc.lr_colors);
+    }
+    (loss_first, loss_last)
+}
+
 impl Mapper {
+    /// The final map refinement after the sequence (as MonoGS and Photo-SLAM do): `iterations` steps over all
+    /// keyframes in turn, then pruning of transparent Gaussians. Returns the milliseconds spent.
+    pub fn refine(&mut self, iterations: usize, cfg: &GsConfig) -> f64 {
+        let t0 = Instant::now();
+        if self.keyframes.is_empty() || iterations == 0 {
+            return 0.0;
+        }
+        let views: Vec<(&Frame, Isometry3<f64>, bool)> =
+            self.keyframes.iter().map(|k| (&k.frame, k.t_camera_world, false)).collect();
+        let schedule: Vec<usize> = (0..iterations).map(|it| it % views.len()).collect();
+        optimise(&mut self.gaussians, &self.renderer, &views, &schedule, cfg);
+        let tau = cfg.map.tau_opacity;
+        let g = &self.gaussians;
+        let keep: Vec<bool> = (0..g.len()).map(|i| sigmoid(g.opacity_logit[i]) >= tau).collect();
+        self.gaussians.retain(|i| keep[i]);
+        t0.elapsed().as_secs_f64() * 1e3
+    }
+
     pub fn new(renderer: Renderer) -> Mapper {
         Mapper { gaussians: Gaussians::default(), keyframes: Vec::new(), renderer, mapped: 0 }
     }
@@ -197,44 +261,14 @@ impl Mapper {
         let ms_densify = t0.elapsed().as_secs_f64() * 1e3;
         let kfs = self.select_keyframes(frame, &t_cw);
         let t1 = Instant::now();
-        let n_px = frame.camera.pixels();
-        let (mut dl_c, mut dl_d) = (vec![0f32; 3 * n_px], vec![0f32; n_px]);
-        let zero_s = vec![0f32; n_px];
-        let n = self.gaussians.len();
-        let (mut a_mean, mut a_rad, mut a_op, mut a_col) =
-            (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
-        let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
+        let views: Vec<(&Frame, Isometry3<f64>, bool)> = std::iter::once((frame, t_cw, true))
+            .chain(kfs.iter().map(|&k| (&self.keyframes[k].frame, self.keyframes[k].t_camera_world, false)))
+            .collect();
         // The current frame every other step, the keyframes in turn between.
-        for it in 0..mc.iterations {
-            let (view, pose, is_current) = if it % 2 == 0 || kfs.is_empty() {
-                (frame, t_cw, true)
-            } else {
-                let kf = &self.keyframes[kfs[(it / 2) % kfs.len()]];
-                (&kf.frame, kf.t_camera_world, false)
-            };
-            let out = self.renderer.render(&self.gaussians, &pose);
-            let loss = map_view_loss(&out, view, cfg, &mut dl_c, &mut dl_d);
-            if is_current {
-                if loss_first.is_nan() {
-                    loss_first = loss;
-                }
-                loss_last = loss;
-            }
-            let (mut gr, _) = self.renderer.backward(&self.gaussians, &out, &dl_c, &dl_d, &zero_s);
-            // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians.
-            if mc.alpha_opacity > 0.0 && n > 0 {
-                let k = mc.alpha_opacity / n as f32;
-                for (i, go) in gr.opacity_logit.iter_mut().enumerate() {
-                    let o = sigmoid(self.gaussians.opacity_logit[i]);
-                    *go += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
-                }
-            }
-            let g = &mut self.gaussians;
-            a_mean.step(g.means.as_flattened_mut(), gr.means.as_flattened(), mc.lr_means);
-            a_rad.step(&mut g.log_radius, &gr.log_radius, mc.lr_log_radius);
-            a_op.step(&mut g.opacity_logit, &gr.opacity_logit, mc.lr_opacity);
-            a_col.step(g.colors.as_flattened_mut(), gr.colors.as_flattened(), mc.lr_colors);
-        }
+        let schedule: Vec<usize> = (0..mc.iterations)
+            .map(|it| if it % 2 == 0 || kfs.is_empty() { 0 } else { 1 + (it / 2) % kfs.len() })
+            .collect();
+        let (loss_first, loss_last) = optimise(&mut self.gaussians, &self.renderer, &views, &schedule, cfg);
         let ms_optimise = t1.elapsed().as_secs_f64() * 1e3;
         let pruned = self.prune(&t_cw, mc);
         self.mapped += 1;

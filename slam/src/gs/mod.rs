@@ -106,6 +106,8 @@ pub struct MapConfig {
     pub densify_stride: usize,
     /// Every n-th mapped frame becomes a keyframe.
     pub keyframe_every: usize,
+    /// Steps of the final refinement over all keyframes after the sequence ([`GsSlam::finish`]; 0 = none).
+    pub final_iterations: usize,
     /// Gaussians larger than this fraction of their distance to the camera are pruned (floaters).
     pub max_radius_fraction: f32,
 }
@@ -127,7 +129,8 @@ impl Default for MapConfig {
             densify_silhouette: 0.5,
             densify_depth_factor: 50.0,
             densify_stride: 1,
-            keyframe_every: 3,
+            keyframe_every: 2,
+            final_iterations: 60,
             max_radius_fraction: 0.1,
         }
     }
@@ -240,7 +243,7 @@ impl GsConfig {
                 return Err(bad(k, v.to_string(), "must be in 1..=16"));
             }
         }
-        if self.map.iterations > 10_000 || self.track.iterations > 10_000 {
+        if self.map.iterations > 10_000 || self.track.iterations > 10_000 || self.map.final_iterations > 100_000 {
             return Err(bad("iterations", "> 10000".into(), "too many"));
         }
         Ok(())

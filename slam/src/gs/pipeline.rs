@@ -115,6 +115,13 @@ impl GsSlam {
         report
     }
 
+    /// Ends the sequence: the final map refinement over the keyframes (`map.final_iterations` steps); returns its
+    /// milliseconds. Call before [`Self::evaluate_heldout`] and writing the map.
+    pub fn finish(&mut self) -> f64 {
+        let iters = self.cfg.map.final_iterations;
+        self.mapper.refine(iters, &self.cfg)
+    }
+
     /// Renders every held-out frame from the final map at its tracked pose and scores it against the frame (the
     /// usual protocol: the map has then also seen the frames after it, as it has the ones before).
     pub fn evaluate_heldout(&self) -> Vec<HeldoutEval> {

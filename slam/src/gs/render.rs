@@ -1,16 +1,22 @@
 //! The tile renderer and its backward pass.
 //!
 //! Forward: every Gaussian is projected (Eq. 9: μ₂D = K E μ / d, r₂D = f r / d, d = (E μ)_z) to a circular splat
-//! whose footprint ends where its opacity falls below 1/255; splats are binned into 4×4-pixel tiles and sorted
-//! front to back per tile; each pixel composites colour, depth and silhouette (Eq. 10–12) with
-//! f = min(0.99, o·exp(−‖p − μ₂D‖² / 2r₂D²)) (shifted to fade in from 0 at the 1/255 edge, see `ALPHA_K`) and
-//! stops once the transmittance drops below 1e-4 (early termination, as 3DGS). Tiles run in parallel (rayon), one row of tiles a task.
+//! whose footprint ends where its opacity falls below 1/255; splats are sorted by depth once and binned into
+//! 4×4-pixel tiles in that order (so each tile's list is front to back); each pixel composites colour, depth and
+//! silhouette (Eq. 10–12) with f = min(0.99, o·exp(−‖p − μ₂D‖² / 2r₂D²)) (shifted to fade in from 0 at the 1/255
+//! edge, see `ALPHA_K`) and stops once the transmittance drops below 1e-4 (early termination, as 3DGS). The 16
+//! pixels of a tile are SIMD lanes: each splat of the list is applied to all of them branch-free (masks as 0/1
+//! factors, a polynomial `exp`), compiled for SSE2 and AVX2+FMA and picked at run time. Rows of tiles run in
+//! parallel (rayon).
 //!
-//! Backward: for each pixel, the same splats are walked back to front, recovering the transmittance by division
+//! Backward: for each pixel, the same splats are walked back to front from the stored final transmittance, recovering the transmittance by division
 //! (α ≤ 0.99 keeps that well conditioned) and the colour "behind" each splat by a running sum, which gives
 //! ∂L/∂α, ∂L/∂c, ∂L/∂d per (tile, splat) entry; entries are summed per splat, then chained through the projection to
 //! the centre, log radius, opacity logit and colour, and to a left se(3) perturbation of the camera pose:
 //! `T_camera_world ← Exp(ξ) · T_camera_world`, ξ = (ρ, φ), so ∂p_c/∂ρ = I and ∂p_c/∂φ = −[p_c]×.
+
+// The lane loops index several arrays in lockstep by lane: explicit indices keep them vectorisable and readable.
+#![allow(clippy::needless_range_loop)]
 
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
@@ -28,6 +34,244 @@ const T_MIN: f32 = 1e-4;
 const ALPHA_K: f32 = ALPHA_MAX / (ALPHA_MAX - ALPHA_MIN);
 /// Centres nearer than this to the camera plane are not drawn.
 pub const NEAR_M: f32 = 0.05;
+
+/// e^x for the splat falloff (x in about [−6, 0]): 2^(x·log₂e) split into 2^n (exponent bits) · 2^f, |f| ≤ ½, with a
+/// degree-6 Taylor polynomial (relative error < 1e-6). libm's `expf` was a fifth of the render time. Forward and
+/// backward use this same function, so the analytic gradients stay those of the image actually rendered.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    // Round to nearest with the 1.5·2²³ trick (no SSE4.1 `roundps` needed, so the tile loops vectorise on SSE2).
+    const MAGIC: f32 = 12_582_912.0;
+    let t = (x * std::f32::consts::LOG2_E).max(-125.0);
+    let k = t + MAGIC;
+    let n = k - MAGIC;
+    let ni = (k.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    let f = (t - n) * std::f32::consts::LN_2;
+    let p = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (1.0 / 120.0 + f * (1.0 / 720.0))))));
+    // Wrapping ops: no overflow checks (test profile) in the lane loops, which would stop them vectorising.
+    f32::from_bits((ni.wrapping_add(127) as u32).wrapping_shl(23)) * p
+}
+
+/// Pixels of a tile, processed as lanes: every splat of the tile's list is applied to all of them at once,
+/// branch-free, so the compiler vectorises the lane loops.
+const LANES: usize = TILE * TILE;
+
+/// The part of a splat the tile loops read, packed (40 bytes).
+#[derive(Debug, Clone, Copy, Default)]
+struct Lite {
+    u: f32,
+    v: f32,
+    inv_2s2: f32,
+    power_min: f32,
+    opacity: f32,
+    color: [f32; 3],
+    depth: f32,
+    s: f32,
+}
+
+impl From<&Splat> for Lite {
+    fn from(s: &Splat) -> Lite {
+        Lite {
+            u: s.u,
+            v: s.v,
+            inv_2s2: s.inv_2s2,
+            power_min: s.power_min,
+            opacity: s.opacity,
+            color: s.color,
+            depth: s.depth,
+            s: s.s,
+        }
+    }
+}
+
+/// Lane sums without reassociating a serial reduction (which would not vectorise): four partial sums.
+#[inline(always)]
+fn lane_sum(a: &[f32; LANES]) -> f32 {
+    let mut s4 = [0f32; 4];
+    for chunk in a.chunks_exact(4) {
+        for j in 0..4 {
+            s4[j] += chunk[j];
+        }
+    }
+    (s4[0] + s4[1]) + (s4[2] + s4[3])
+}
+
+/// The tile kernels compiled twice: for the baseline target (SSE2, 4 lanes a vector) and with AVX2 + FMA (8 lanes),
+/// chosen at run time; the release profile does not set `target-cpu`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn forward_tile_avx2(list: &[Lite], px: &[f32; LANES], py: &[f32; LANES], live: [f32; LANES]) -> TileOut {
+    forward_tile_body(list, px, py, live)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+fn backward_tile_avx2(
+    list: &[Lite],
+    grads: &mut [[f32; 8]],
+    px: &[f32; LANES],
+    py: &[f32; LANES],
+    walked: &[f32; LANES],
+    final_t: &[f32; LANES],
+    gch: &[[f32; LANES]; 5],
+) {
+    backward_tile_body(list, grads, px, py, walked, final_t, gch)
+}
+
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+fn forward_tile(list: &[Lite], px: &[f32; LANES], py: &[f32; LANES], live: [f32; LANES]) -> TileOut {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
+        return unsafe { forward_tile_avx2(list, px, py, live) };
+    }
+    forward_tile_body(list, px, py, live)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn backward_tile(
+    list: &[Lite],
+    grads: &mut [[f32; 8]],
+    px: &[f32; LANES],
+    py: &[f32; LANES],
+    walked: &[f32; LANES],
+    final_t: &[f32; LANES],
+    gch: &[[f32; LANES]; 5],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
+        return unsafe { backward_tile_avx2(list, grads, px, py, walked, final_t, gch) };
+    }
+    backward_tile_body(list, grads, px, py, walked, final_t, gch)
+}
+
+/// Pixel coordinates of tile (`tx`, `ty`) as lanes (row-major in the tile) and 1 where the pixel is in the image.
+fn tile_lanes(tx: usize, ty: usize, w: usize, h: usize) -> ([f32; LANES], [f32; LANES], [f32; LANES]) {
+    let (mut px, mut py, mut live) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+    for l in 0..LANES {
+        let (x, y) = (tx * TILE + l % TILE, ty * TILE + l / TILE);
+        px[l] = x as f32;
+        py[l] = y as f32;
+        live[l] = if x < w && y < h { 1.0 } else { 0.0 };
+    }
+    (px, py, live)
+}
+
+/// Per-pixel forward state of one tile.
+struct TileOut {
+    t: [f32; LANES],
+    c: [[f32; LANES]; 3],
+    d: [f32; LANES],
+    walked: [f32; LANES],
+}
+
+/// Composites `list` (front to back) over the tile's pixels at (`px`, `py`); `live` is 1 for pixels inside the image.
+#[inline(always)]
+fn forward_tile_body(list: &[Lite], px: &[f32; LANES], py: &[f32; LANES], mut live: [f32; LANES]) -> TileOut {
+    let mut o = TileOut { t: [1.0; LANES], c: [[0.0; LANES]; 3], d: [0.0; LANES], walked: [0.0; LANES] };
+    for (n, sp) in list.iter().enumerate() {
+        let mut any = [0f32; LANES];
+        let next = (n + 1) as f32;
+        // Branch-free (masks as 0/1 factors), so that the lane loop vectorises.
+        for l in 0..LANES {
+            let (dx, dy) = (px[l] - sp.u, py[l] - sp.v);
+            let power = -(dx * dx + dy * dy) * sp.inv_2s2;
+            let raw = (sp.opacity * fast_exp(power.max(-80.0))).min(ALPHA_MAX);
+            let inside = ((power > sp.power_min) & (raw > ALPHA_MIN)) as u32 as f32;
+            let alpha = (raw - ALPHA_MIN) * ALPHA_K * inside;
+            let t = o.t[l];
+            let test_t = t * (1.0 - alpha);
+            // Early termination (3DGS): the splat that would take T below T_MIN ends the pixel, uncomposited.
+            let keep = (test_t >= T_MIN) as u32 as f32;
+            let on = live[l] * keep;
+            live[l] *= keep;
+            let wgt = alpha * t * on;
+            o.c[0][l] += sp.color[0] * wgt;
+            o.c[1][l] += sp.color[1] * wgt;
+            o.c[2][l] += sp.color[2] * wgt;
+            o.d[l] += sp.depth * wgt;
+            o.t[l] = on * test_t + (1.0 - on) * t;
+            let hit = on * inside;
+            o.walked[l] = hit * next + (1.0 - hit) * o.walked[l];
+            any[l] = live[l];
+        }
+        if lane_sum(&any) == 0.0 {
+            break;
+        }
+    }
+    o
+}
+
+/// The backward pass of one tile: walks `list` back to front from each pixel's last composited splat and adds
+/// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn backward_tile_body(
+    list: &[Lite],
+    grads: &mut [[f32; 8]],
+    px: &[f32; LANES],
+    py: &[f32; LANES],
+    walked: &[f32; LANES],
+    final_t: &[f32; LANES],
+    gch: &[[f32; LANES]; 5],
+) {
+    let n_max = walked.iter().fold(0f32, |a, &b| a.max(b)) as usize;
+    let mut t = *final_t;
+    // Colour, depth and silhouette composited behind the current splat.
+    let mut acc = [[0f32; LANES]; 5];
+    let mut e = [[0f32; LANES]; 8];
+    for m in (0..n_max).rev() {
+        let sp = &list[m];
+        let ch = [sp.color[0], sp.color[1], sp.color[2], sp.depth, 1.0];
+        let k2 = 2.0 * sp.inv_2s2;
+        let inv_s = 1.0 / sp.s;
+        let mf = m as f32;
+        for l in 0..LANES {
+            let (dx, dy) = (px[l] - sp.u, py[l] - sp.v);
+            let q = dx * dx + dy * dy;
+            let power = -q * sp.inv_2s2;
+            let gauss = fast_exp(power.max(-80.0));
+            let raw = sp.opacity * gauss;
+            let rawc = raw.min(ALPHA_MAX);
+            let on = ((mf < walked[l]) & (power > sp.power_min) & (rawc > ALPHA_MIN)) as u32 as f32;
+            let alpha = (rawc - ALPHA_MIN) * ALPHA_K * on;
+            t[l] /= 1.0 - alpha;
+            let wgt = alpha * t[l];
+            let mut dl_dalpha = 0f32;
+            for c in 0..5 {
+                dl_dalpha += gch[c][l] * (ch[c] - acc[c][l]);
+                acc[c][l] = ch[c] * alpha + (1.0 - alpha) * acc[c][l];
+            }
+            dl_dalpha *= t[l];
+            e[4][l] = wgt * gch[0][l];
+            e[5][l] = wgt * gch[1][l];
+            e[6][l] = wgt * gch[2][l];
+            e[7][l] = wgt * gch[3][l];
+            let lin = on * ((raw < ALPHA_MAX) as u32 as f32);
+            let g = dl_dalpha * ALPHA_K * lin;
+            e[3][l] = g * gauss;
+            let dpow = g * raw * k2;
+            e[0][l] = dpow * dx;
+            e[1][l] = dpow * dy;
+            e[2][l] = dpow * q * inv_s;
+        }
+        let out = &mut grads[m];
+        for c in 0..8 {
+            out[c] += lane_sum(&e[c]);
+        }
+    }
+}
 
 /// A projected Gaussian.
 #[derive(Debug, Clone, Copy, Default)]
@@ -85,6 +329,12 @@ impl RenderOutput {
     /// Number of Gaussians that reached the image.
     pub fn visible(&self) -> usize {
         self.splats.len()
+    }
+
+    /// (tile entries, Gaussians walked per pixel on average): the renderer's work.
+    pub fn work(&self) -> (usize, f64) {
+        let walked: u64 = self.n_walked.iter().map(|&n| n as u64).sum();
+        (self.entries.len(), walked as f64 / self.n_walked.len().max(1) as f64)
     }
 
     /// Map indices of the visible Gaussians.
@@ -169,7 +419,12 @@ impl Renderer {
         let tr: Vector3<f32> = t_camera_world.translation.vector.cast();
         let splats = self.project(g, &rot, &tr);
 
-        // Bin into tiles (counting sort), then sort each tile front to back.
+        // Bin into tiles (counting sort) in global depth order, so each tile's list comes out front to back
+        // without a sort per tile.
+        let mut order: Vec<u32> = (0..splats.len() as u32).collect();
+        order.par_sort_unstable_by(|&a, &b| {
+            splats[a as usize].depth.total_cmp(&splats[b as usize].depth).then(a.cmp(&b))
+        });
         let mut counts = vec![0usize; tw * th + 1];
         let ranges: Vec<(usize, usize, usize, usize)> = splats.iter().map(|s| self.tile_range(s)).collect();
         for &(x0, x1, y0, y1) in &ranges {
@@ -185,28 +440,15 @@ impl Renderer {
         let offsets = counts;
         let mut fill = offsets.clone();
         let mut entries = vec![0u32; offsets[tw * th]];
-        for (j, &(x0, x1, y0, y1)) in ranges.iter().enumerate() {
+        for &j in &order {
+            let (x0, x1, y0, y1) = ranges[j as usize];
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
                     let k = ty * tw + tx;
-                    entries[fill[k]] = j as u32;
+                    entries[fill[k]] = j;
                     fill[k] += 1;
                 }
             }
-        }
-        {
-            let mut rest: &mut [u32] = &mut entries;
-            let mut slices = Vec::with_capacity(tw * th);
-            for k in 0..tw * th {
-                let (a, b) = rest.split_at_mut(offsets[k + 1] - offsets[k]);
-                slices.push(a);
-                rest = b;
-            }
-            slices.into_par_iter().for_each(|s| {
-                s.sort_unstable_by(|&a, &b| {
-                    splats[a as usize].depth.total_cmp(&splats[b as usize].depth).then(a.cmp(&b))
-                })
-            });
         }
 
         let mut color = vec![0f32; w * h * 3];
@@ -223,48 +465,26 @@ impl Renderer {
             .zip(n_walked.par_chunks_mut(rows))
             .enumerate()
             .for_each(|(ty, ((((col, dep), sil), ft), nw))| {
-                let mut local: Vec<Splat> = Vec::new();
+                let mut local: Vec<Lite> = Vec::new();
                 for tx in 0..tw {
                     let k = ty * tw + tx;
                     local.clear();
-                    local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| splats[j as usize]));
-                    let y_end = ((ty + 1) * TILE).min(h);
-                    let x_end = ((tx + 1) * TILE).min(w);
-                    for py in ty * TILE..y_end {
-                        let ly = py - ty * TILE;
-                        for px in tx * TILE..x_end {
-                            let (mut t, mut c, mut d, mut walked) = (1f32, [0f32; 3], 0f32, 0u32);
-                            let (fx, fy) = (px as f32, py as f32);
-                            for (n, sp) in local.iter().enumerate() {
-                                let (dx, dy) = (fx - sp.u, fy - sp.v);
-                                let power = -(dx * dx + dy * dy) * sp.inv_2s2;
-                                if power <= sp.power_min {
-                                    continue;
-                                }
-                                let raw = (sp.opacity * power.exp()).min(ALPHA_MAX);
-                                if raw <= ALPHA_MIN {
-                                    continue;
-                                }
-                                let alpha = (raw - ALPHA_MIN) * ALPHA_K;
-                                let test_t = t * (1.0 - alpha);
-                                if test_t < T_MIN {
-                                    break;
-                                }
-                                let wgt = alpha * t;
-                                c[0] += sp.color[0] * wgt;
-                                c[1] += sp.color[1] * wgt;
-                                c[2] += sp.color[2] * wgt;
-                                d += sp.depth * wgt;
-                                t = test_t;
-                                walked = n as u32 + 1;
-                            }
-                            let i = ly * w + px;
-                            col[3 * i..3 * i + 3].copy_from_slice(&c);
-                            dep[i] = d;
-                            sil[i] = 1.0 - t;
-                            ft[i] = t;
-                            nw[i] = walked;
+                    local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| Lite::from(&splats[j as usize])));
+                    let (px, py, live) = tile_lanes(tx, ty, w, h);
+                    let o = forward_tile(&local, &px, &py, live);
+                    for l in 0..LANES {
+                        if live[l] == 0.0 {
+                            continue;
                         }
+                        let (x, ly) = (tx * TILE + l % TILE, l / TILE);
+                        let i = ly * w + x;
+                        col[3 * i] = o.c[0][l];
+                        col[3 * i + 1] = o.c[1][l];
+                        col[3 * i + 2] = o.c[2][l];
+                        dep[i] = o.d[l];
+                        sil[i] = 1.0 - o.t[l];
+                        ft[i] = o.t[l];
+                        nw[i] = o.walked[l] as u32;
                     }
                 }
             });
@@ -296,70 +516,37 @@ impl Renderer {
             }
             rows.into_par_iter().enumerate().for_each(|(ty, row)| {
                 let base = out.offsets[ty * tw];
-                let mut local: Vec<Splat> = Vec::new();
+                let mut local: Vec<Lite> = Vec::new();
                 for tx in 0..tw {
                     let k = ty * tw + tx;
                     let (a, b) = (out.offsets[k], out.offsets[k + 1]);
-                    local.clear();
-                    local.extend(out.entries[a..b].iter().map(|&j| out.splats[j as usize]));
-                    let grads = &mut row[a - base..b - base];
-                    let y_end = ((ty + 1) * TILE).min(h);
-                    let x_end = ((tx + 1) * TILE).min(w);
-                    for py in ty * TILE..y_end {
-                        for px in tx * TILE..x_end {
-                            let i = py * w + px;
-                            let n = out.n_walked[i] as usize;
-                            if n == 0 {
-                                continue;
-                            }
-                            let gc = [dl_color[3 * i], dl_color[3 * i + 1], dl_color[3 * i + 2]];
-                            let (gd, gs) = (dl_depth[i], dl_sil[i]);
-                            if gc == [0.0; 3] && gd == 0.0 && gs == 0.0 {
-                                continue;
-                            }
-                            let (fx, fy) = (px as f32, py as f32);
-                            let mut t = out.final_t[i];
-                            // Colour, depth and silhouette composited behind the current splat.
-                            let mut acc = [0f32; 5];
-                            for m in (0..n).rev() {
-                                let sp = &local[m];
-                                let (dx, dy) = (fx - sp.u, fy - sp.v);
-                                let q = dx * dx + dy * dy;
-                                if -q * sp.inv_2s2 <= sp.power_min {
-                                    continue;
-                                }
-                                let gauss = (-q * sp.inv_2s2).exp();
-                                let raw = sp.opacity * gauss;
-                                if raw.min(ALPHA_MAX) <= ALPHA_MIN {
-                                    continue;
-                                }
-                                let alpha = (raw.min(ALPHA_MAX) - ALPHA_MIN) * ALPHA_K;
-                                t /= 1.0 - alpha;
-                                let wgt = alpha * t;
-                                let ch = [sp.color[0], sp.color[1], sp.color[2], sp.depth, 1.0];
-                                let gch = [gc[0], gc[1], gc[2], gd, gs];
-                                let mut dl_dalpha = 0f32;
-                                for c in 0..5 {
-                                    dl_dalpha += gch[c] * (ch[c] - acc[c]);
-                                    acc[c] = ch[c] * alpha + (1.0 - alpha) * acc[c];
-                                }
-                                dl_dalpha *= t;
-                                let e = &mut grads[m];
-                                e[4] += wgt * gc[0];
-                                e[5] += wgt * gc[1];
-                                e[6] += wgt * gc[2];
-                                e[7] += wgt * gd;
-                                if raw < ALPHA_MAX {
-                                    e[3] += dl_dalpha * ALPHA_K * gauss;
-                                    let dl_dpower = dl_dalpha * ALPHA_K * raw;
-                                    let k2 = 2.0 * sp.inv_2s2;
-                                    e[0] += dl_dpower * dx * k2;
-                                    e[1] += dl_dpower * dy * k2;
-                                    e[2] += dl_dpower * q * k2 / sp.s;
-                                }
-                            }
+                    let (px, py, live) = tile_lanes(tx, ty, w, h);
+                    let mut walked = [0f32; LANES];
+                    let mut final_t = [1f32; LANES];
+                    let mut gch = [[0f32; LANES]; 5];
+                    let mut any = false;
+                    for l in 0..LANES {
+                        if live[l] == 0.0 {
+                            continue;
                         }
+                        let i = (ty * TILE + l / TILE) * w + tx * TILE + l % TILE;
+                        let g = [dl_color[3 * i], dl_color[3 * i + 1], dl_color[3 * i + 2], dl_depth[i], dl_sil[i]];
+                        if out.n_walked[i] == 0 || g == [0.0; 5] {
+                            continue;
+                        }
+                        walked[l] = out.n_walked[i] as f32;
+                        final_t[l] = out.final_t[i];
+                        for c in 0..5 {
+                            gch[c][l] = g[c];
+                        }
+                        any = true;
                     }
+                    if !any {
+                        continue;
+                    }
+                    local.clear();
+                    local.extend(out.entries[a..b].iter().map(|&j| Lite::from(&out.splats[j as usize])));
+                    backward_tile(&local, &mut row[a - base..b - base], &px, &py, &walked, &final_t, &gch);
                 }
             });
         }
@@ -508,6 +695,15 @@ mod tests {
             assert!(err < 2e-2, "pose {k}: numeric {num}, analytic {}", gpose[k]);
         }
         eprintln!("worst relative error {worst:.2e}");
+    }
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        for k in 0..=2000 {
+            let x = -8.0 + k as f32 * 0.004;
+            let (a, b) = (fast_exp(x), x.exp());
+            assert!((a - b).abs() <= 1e-6 * b, "{x}: {a} vs {b}");
+        }
     }
 
     #[test]
