@@ -3,8 +3,8 @@
 //! (`/ground_truth/odom`) through the head chain (`/joint_states`, kinematics) and `/tf_static`'s head → camera,
 //! perturbed as an odometry error would be; `D_real` is the LiDAR frames of the last second, put into the world at
 //! each point's own time, projected into the camera. Checked: held-out views (tracked, never mapped) render from
-//! the final map at ≥ 28 dB mean PSNR (the floor); tracking reduces the rotation error of the perturbed
-//! prior and does not increase the translation error; the Table 5 ablations run; our SSIM and PSNR match
+//! the final map at ≥ 28 dB mean PSNR (the floor); tracking reduces the rotation and the translation error
+//! of the perturbed prior; the Table 5 ablations run; our SSIM and PSNR match
 //! scikit-image's.
 //!
 //! The camera is recorded anti-aliased (`camera.supersample = 2`, 4 rays a pixel), as a real camera's optics and
@@ -283,7 +283,7 @@ fn heldout_views_render_from_the_final_map() {
     let r = full_run();
     eprintln!("psnr {:?} ssim {:?} gaussians {}", r.psnr, r.ssim, r.gaussians);
     assert!(r.psnr.len() >= 2);
-    // The floor. Measured: 27.73 and 29.36 dB (mean 28.5), SSIM 0.84 / 0.85, with these priors and the
+    // The floor. Measured: 30.42 and 28.97 dB (mean 29.7), SSIM 0.90 / 0.86, with these priors and the
     // final refinement.
     assert!(mean(&r.psnr) >= 28.0, "held-out PSNR {:.2} dB", mean(&r.psnr));
     assert!(mean(&r.ssim) > 0.8, "held-out SSIM {:.3}", mean(&r.ssim));
@@ -301,10 +301,10 @@ fn tracking_reduces_the_camera_pose_error() {
         t(&r.tracked_err) * 100.0,
         a(&r.tracked_err).to_degrees()
     );
-    // Measured: rotation 0.60° -> 0.29°; translation 2.45 cm -> 2.43 cm (practically not reduced: a 2 cm shift
-    // is ≈1 px of parallax at these ranges, the map's own blur).
+    // Both must come down. Measured: 2.45 cm / 0.60° -> 1.70 cm / 0.23°. Without the L1 depth term (`track.w_depth_l1 = 0`, the paper's gradient losses alone)
+    // the translation stays at 2.43 cm: a 2 cm shift is ≈1 px of parallax at these ranges.
     assert!(a(&r.tracked_err) < 0.6 * a(&r.prior_err), "rotation not reduced");
-    assert!(t(&r.tracked_err) <= t(&r.prior_err), "translation made worse");
+    assert!(t(&r.tracked_err) < 0.85 * t(&r.prior_err), "translation not reduced");
 }
 
 /// Table 5's rows on a shorter piece: without the odometry prior (constant velocity, 60 iterations) and without

@@ -71,7 +71,7 @@ impl Default for TrackConfig {
             lr_translation: 0.002,
             lr_rotation: 0.002,
             silhouette_threshold: 0.99,
-            w_depth_l1: 0.0,
+            w_depth_l1: 1.0,
             w_rgb_l1: 0.0,
         }
     }
