@@ -624,6 +624,7 @@ fn gaussian_tracking_runs_beside_the_odometry() {
     assert!(frames >= 12, "most of the 18 images mapped: {g}");
     assert_eq!(g["dropped"], 0, "simulation waits for the map: {g}");
     assert!(g["gaussians"].as_u64().unwrap() > 500, "{g}");
+    assert!(g["ms_final_refine"].as_f64().unwrap() > 0.0, "the written map is refined over its keyframes: {g}");
     let ply = std::fs::read(&map).expect("the map is written");
     assert!(ply.starts_with(b"ply\n"), "a PLY file");
 

@@ -38,6 +38,8 @@ pub struct GsSummary {
     /// How far tracking moved the camera from the odometry's prior, on average [m] and [deg].
     pub correction_m_mean: f64,
     pub correction_deg_mean: f64,
+    /// The final refinement over the keyframes before the map is written (0 when no map is written).
+    pub ms_final_refine: f64,
     pub map: Option<String>,
 }
 
@@ -208,15 +210,18 @@ fn map_thread(
         let stamp = Stamp(rep.stamp_ns);
         publish(stamp, gm::PoseStamped { header: header(stamp, "odom"), pose: pose_to_ros(&rep.t_world_camera) });
     }
-    let gaussians = slam.as_ref().map_or(0, |s| s.mapper.gaussians.len());
-    let map = match (&map_out, &slam) {
+    // The map that is written gets the same final refinement over its keyframes as `humanoid slam map`'s.
+    let mut ms_final_refine = 0.0;
+    let map = match (&map_out, slam.as_mut()) {
         (Some(path), Some(s)) => {
+            ms_final_refine = s.finish();
             slam::gs::ply::write_ply(&s.mapper.gaussians, path)
                 .with_context(|| format!("writing the Gaussian map {}", path.display()))?;
             Some(path.display().to_string())
         }
         _ => None,
     };
+    let gaussians = slam.as_ref().map_or(0, |s| s.mapper.gaussians.len());
     Ok(GsSummary {
         frames,
         dropped: 0,
@@ -226,6 +231,7 @@ fn map_thread(
         ms_mapping_mean: mean(&map_ms),
         correction_m_mean: mean(&corr_m),
         correction_deg_mean: mean(&corr_deg),
+        ms_final_refine,
         map,
     })
 }
