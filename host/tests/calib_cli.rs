@@ -144,8 +144,11 @@ fn calibrates_a_synthetic_scene_and_writes_yaml_json_and_overlay() {
 }
 
 fn assert_refused(args: &[&str], want: &str) {
+    // One file per call: the refusal tests run in parallel in the same directory.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let f = files();
-    let out = f.root.join(format!("kept_{}.yaml", want.len()));
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let out = f.root.join(format!("kept_{n}.yaml"));
     std::fs::write(&out, "T_camera_lidar: {translation: [1, 2, 3], rotation: [0, 0, 0, 1]}\n").expect("old file");
     let before = std::fs::read(&out).expect("read");
     let mut all: Vec<&str> = vec!["calib", "lidar-camera"];
@@ -160,7 +163,8 @@ fn assert_refused(args: &[&str], want: &str) {
     let leftovers: Vec<_> = std::fs::read_dir(&f.root)
         .expect("dir")
         .flatten()
-        .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+        // Only this call's own temporary file: the other tests write theirs in the same folder at the same time.
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&format!(".kept_{n}.yaml.tmp")))
         .collect();
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
 }
