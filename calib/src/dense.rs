@@ -30,13 +30,11 @@ pub struct DensePoint {
 /// Depth discontinuities along the rings, weighted by `min(jump, cap)^γ` (the near side, half a step out).
 pub fn ring_discontinuities(cloud: &Cloud, rings: &[Vec<usize>], cfg: &DenseConfig) -> Vec<DensePoint> {
     let pt = |i: usize| cloud.points[i].p();
-    let az = |i: usize| f64::from(cloud.points[i].y).atan2(f64::from(cloud.points[i].x));
+    let az = |i: usize| crate::rings::azimuth(cloud, i);
     rings
         .par_iter()
         .flat_map_iter(|ring| {
-            let mut steps: Vec<f64> = ring.windows(2).map(|w| az(w[1]) - az(w[0])).filter(|d| *d > 0.0).collect();
-            steps.sort_by(f64::total_cmp);
-            let step = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+            let step = crate::rings::median_azimuth_step(cloud, ring);
             let mut out = Vec::new();
             if step <= 0.0 {
                 return out;

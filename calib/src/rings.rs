@@ -62,11 +62,9 @@ pub fn ring_edges(cloud: &Cloud, rings: &[Vec<usize>], cfg: &RingConfig) -> Vec<
         .par_iter()
         .flat_map_iter(|ring| {
             let m = ring.len();
-            let az = |i: usize| f64::from(cloud.points[i].y).atan2(f64::from(cloud.points[i].x));
+            let az = |i: usize| azimuth(cloud, i);
             // Typical azimuth step of this ring: neighbours farther apart than a few steps are a gap, not an edge.
-            let mut steps: Vec<f64> = ring.windows(2).map(|w| az(w[1]) - az(w[0])).filter(|d| *d > 0.0).collect();
-            steps.sort_by(f64::total_cmp);
-            let step = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+            let step = median_azimuth_step(cloud, ring);
             let mut out = Vec::new();
             if step <= 0.0 {
                 return out;
@@ -145,4 +143,17 @@ pub fn ring_edges(cloud: &Cloud, rings: &[Vec<usize>], cfg: &RingConfig) -> Vec<
         edges.extend(found);
     }
     edges
+}
+
+/// Azimuth of point `i` about the sensor's z axis [rad].
+pub(crate) fn azimuth(cloud: &Cloud, i: usize) -> f64 {
+    f64::from(cloud.points[i].y).atan2(f64::from(cloud.points[i].x))
+}
+
+/// The median azimuth step between neighbours along `ring` (0 when the ring has no forward step).
+pub(crate) fn median_azimuth_step(cloud: &Cloud, ring: &[usize]) -> f64 {
+    let mut steps: Vec<f64> =
+        ring.windows(2).map(|w| azimuth(cloud, w[1]) - azimuth(cloud, w[0])).filter(|d| *d > 0.0).collect();
+    steps.sort_by(f64::total_cmp);
+    steps.get(steps.len() / 2).copied().unwrap_or(0.0)
 }
