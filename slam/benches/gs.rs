@@ -72,7 +72,12 @@ fn bench(c: &mut Criterion) {
             Translation3::new(0.01, 0.0, 0.0),
             UnitQuaternion::from_euler_angles(0.005, 0.0, 0.0),
         ) * pose(6);
-        eprintln!("{w}x{h}: {} Gaussians, {} keyframes", mapper.gaussians.len(), mapper.keyframes.len());
+        let (entries, walked) = mapper.renderer.render(&mapper.gaussians, &pose(6).inverse()).work();
+        eprintln!(
+            "{w}x{h}: {} Gaussians, {} keyframes, {entries} tile entries, {walked:.1} list entries walked a pixel",
+            mapper.gaussians.len(),
+            mapper.keyframes.len()
+        );
         let mut g = c.benchmark_group(format!("gs_{w}x{h}"));
         g.sample_size(10);
         g.bench_function("tracking_10_iterations", |b| {

@@ -31,31 +31,55 @@ pub fn gradient_loss(
     }
     let norm = weight / (w * h) as f32;
     let ok = |i: usize| mask.is_none_or(|m| m[i]);
-    let mut loss = 0f64;
-    for v in 0..h {
-        for u in 0..w {
-            let i = v * w + u;
-            if !ok(i) {
-                continue;
-            }
-            for (go, j) in [(u + 1 < w, i + 1), (v + 1 < h, i + w)] {
-                if !go || !ok(j) {
+    let ch = channels;
+    // The residual of each difference to the right (ex) and down (ey), 0 where it does not count; rows in parallel,
+    // then each pixel gathers its share of the gradient from the differences it takes part in.
+    let (mut ex, mut ey) = (vec![0f32; w * h * ch], vec![0f32; w * h * ch]);
+    let loss: f64 = ex
+        .par_chunks_mut(w * ch)
+        .zip(ey.par_chunks_mut(w * ch))
+        .enumerate()
+        .map(|(v, (rx, ry))| {
+            let mut loss = 0f64;
+            for u in 0..w {
+                let i = v * w + u;
+                if !ok(i) {
                     continue;
                 }
-                for c in 0..channels {
-                    let (a, b) = (i * channels + c, j * channels + c);
-                    if !(target[a].is_finite() && target[b].is_finite()) {
+                for (go, j, out) in [(u + 1 < w, i + 1, &mut *rx), (v + 1 < h, i + w, &mut *ry)] {
+                    if !go || !ok(j) {
                         continue;
                     }
-                    let e = (render[b] - render[a]) - (target[b] - target[a]);
-                    loss += (norm * e * e) as f64;
-                    let ge = 2.0 * norm * e;
-                    grad[b] += ge;
-                    grad[a] -= ge;
+                    for c in 0..ch {
+                        let (a, b) = (i * ch + c, j * ch + c);
+                        if !(target[a].is_finite() && target[b].is_finite()) {
+                            continue;
+                        }
+                        let e = (render[b] - render[a]) - (target[b] - target[a]);
+                        loss += (norm * e * e) as f64;
+                        out[u * ch + c] = e;
+                    }
                 }
             }
+            loss
+        })
+        .sum();
+    let k2 = 2.0 * norm;
+    grad.par_chunks_mut(w * ch).enumerate().for_each(|(v, row)| {
+        for u in 0..w {
+            for c in 0..ch {
+                let k = (v * w + u) * ch + c;
+                let mut g = -ex[k] - ey[k];
+                if u > 0 {
+                    g += ex[k - ch];
+                }
+                if v > 0 {
+                    g += ey[k - w * ch];
+                }
+                row[u * ch + c] += k2 * g;
+            }
         }
-    }
+    });
     loss
 }
 
@@ -73,33 +97,42 @@ pub fn l1_loss(
     }
     let n_px = render.len() / channels;
     let norm = weight / n_px as f32;
-    let mut loss = 0f64;
-    for k in 0..render.len() {
-        if mask.is_some_and(|m| !m[k / channels]) || !target[k].is_finite() {
-            continue;
-        }
-        let e = render[k] - target[k];
-        loss += (norm * e.abs()) as f64;
-        grad[k] += norm * e.signum();
-    }
-    loss
+    // Pixels in parallel, a few thousand at a time.
+    let chunk = 4096 * channels;
+    grad.par_chunks_mut(chunk)
+        .enumerate()
+        .map(|(b, gs)| {
+            let mut loss = 0f64;
+            for (o, g) in gs.iter_mut().enumerate() {
+                let k = b * chunk + o;
+                if mask.is_some_and(|m| !m[k / channels]) || !target[k].is_finite() {
+                    continue;
+                }
+                let e = render[k] - target[k];
+                loss += (norm * e.abs()) as f64;
+                *g += norm * e.signum();
+            }
+            loss
+        })
+        .sum()
 }
 
+/// Separable filtering with `k` and zero padding. Each pass is written as one multiply-add over a whole row per tap,
+/// which vectorises (a per-pixel loop with clamped bounds does not).
 fn filter_zero(img: &[f32], w: usize, h: usize, k: &[f32]) -> Vec<f32> {
     let r = k.len() / 2;
     let mut tmp = vec![0f32; w * h];
-    tmp.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
-        let src = &img[v * w..(v + 1) * w];
-        for (u, o) in row.iter_mut().enumerate() {
-            let lo = u.saturating_sub(r);
-            let hi = (u + r).min(w - 1);
-            let mut s = 0.0;
-            for x in lo..=hi {
-                s += k[x + r - u] * src[x];
+    tmp.par_chunks_mut(w).enumerate().for_each_init(
+        || vec![0f32; w + 2 * r],
+        |pad, (v, row)| {
+            pad[r..r + w].copy_from_slice(&img[v * w..(v + 1) * w]);
+            for (j, &kj) in k.iter().enumerate() {
+                for (o, s) in row.iter_mut().zip(&pad[j..j + w]) {
+                    *o += kj * s;
+                }
             }
-            *o = s;
-        }
-    });
+        },
+    );
     let mut out = vec![0f32; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let lo = v.saturating_sub(r);
@@ -129,42 +162,53 @@ pub fn ssim_loss(
     let k: Vec<f32> = gaussian_window(1.5, 3.5).into_iter().map(|v| v as f32).collect();
     let (c1, c2) = (1e-4f32, 9e-4f32);
     let n = (w * h * channels) as f32;
-    let mut ssim_sum = 0f64;
-    for c in 0..channels {
-        let x: Vec<f32> = (0..w * h).map(|i| render[i * channels + c]).collect();
-        let y: Vec<f32> = (0..w * h).map(|i| target[i * channels + c]).collect();
-        let f = |v: &[f32]| filter_zero(v, w, h, &k);
-        let mx = f(&x);
-        let my = f(&y);
-        let sxx = f(&x.iter().map(|v| v * v).collect::<Vec<_>>());
-        let syy = f(&y.iter().map(|v| v * v).collect::<Vec<_>>());
-        let sxy = f(&x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>());
-        let mut d_mu = vec![0f32; w * h];
-        let mut d_sxx = vec![0f32; w * h];
-        let mut d_sxy = vec![0f32; w * h];
-        for i in 0..w * h {
-            let (ux, uy) = (mx[i], my[i]);
-            let a1 = 2.0 * ux * uy + c1;
-            let a2 = 2.0 * (sxy[i] - ux * uy) + c2;
-            let b1 = ux * ux + uy * uy + c1;
-            let b2 = (sxx[i] - ux * ux) + (syy[i] - uy * uy) + c2;
-            let bb = b1 * b2;
-            let s = a1 * a2 / bb;
-            ssim_sum += s as f64;
-            // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (μx, E[x²], E[xy] independent), written without dividing by A1, A2.
-            d_mu[i] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
-            d_sxx[i] = -s / b2;
-            d_sxy[i] = 2.0 * a1 / bb;
-        }
-        if weight != 0.0 {
-            // The adjoint of zero-padded filtering with a symmetric window is the same filtering.
-            let g_mu = f(&d_mu);
-            let g_xx = f(&d_sxx);
-            let g_xy = f(&d_sxy);
-            let scale = -weight / n;
+    // Channels in parallel: each returns its SSIM sum and its gradient (one value a pixel).
+    let per: Vec<(f64, Vec<f32>)> = (0..channels)
+        .into_par_iter()
+        .map(|c| {
+            let x: Vec<f32> = (0..w * h).map(|i| render[i * channels + c]).collect();
+            let y: Vec<f32> = (0..w * h).map(|i| target[i * channels + c]).collect();
+            let f = |v: &[f32]| filter_zero(v, w, h, &k);
+            let mx = f(&x);
+            let my = f(&y);
+            let sxx = f(&x.iter().map(|v| v * v).collect::<Vec<_>>());
+            let syy = f(&y.iter().map(|v| v * v).collect::<Vec<_>>());
+            let sxy = f(&x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>());
+            let mut d_mu = vec![0f32; w * h];
+            let mut d_sxx = vec![0f32; w * h];
+            let mut d_sxy = vec![0f32; w * h];
+            let mut ssim_sum = 0f64;
             for i in 0..w * h {
-                grad[i * channels + c] += scale * (g_mu[i] + 2.0 * x[i] * g_xx[i] + y[i] * g_xy[i]);
+                let (ux, uy) = (mx[i], my[i]);
+                let a1 = 2.0 * ux * uy + c1;
+                let a2 = 2.0 * (sxy[i] - ux * uy) + c2;
+                let b1 = ux * ux + uy * uy + c1;
+                let b2 = (sxx[i] - ux * ux) + (syy[i] - uy * uy) + c2;
+                let bb = b1 * b2;
+                let s = a1 * a2 / bb;
+                ssim_sum += s as f64;
+                // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (μx, E[x²], E[xy] independent), written without dividing by A1, A2.
+                d_mu[i] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
+                d_sxx[i] = -s / b2;
+                d_sxy[i] = 2.0 * a1 / bb;
             }
+            let mut gc = Vec::new();
+            if weight != 0.0 {
+                // The adjoint of zero-padded filtering with a symmetric window is the same filtering.
+                let g_mu = f(&d_mu);
+                let g_xx = f(&d_sxx);
+                let g_xy = f(&d_sxy);
+                let scale = -weight / n;
+                gc = (0..w * h).map(|i| scale * (g_mu[i] + 2.0 * x[i] * g_xx[i] + y[i] * g_xy[i])).collect();
+            }
+            (ssim_sum, gc)
+        })
+        .collect();
+    let mut ssim_sum = 0f64;
+    for (c, (sum, gc)) in per.into_iter().enumerate() {
+        ssim_sum += sum;
+        for (i, g) in gc.into_iter().enumerate() {
+            grad[i * channels + c] += g;
         }
     }
     let ssim = ssim_sum / n as f64;

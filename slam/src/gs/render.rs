@@ -2,12 +2,16 @@
 //!
 //! Forward: every Gaussian is projected (Eq. 9: μ₂D = K E μ / d, r₂D = f r / d, d = (E μ)_z) to a circular splat
 //! whose footprint ends where its opacity falls below 1/255; splats are sorted by depth once and binned into
-//! 4×4-pixel tiles in that order (so each tile's list is front to back); each pixel composites colour, depth and
+//! 16×16-pixel tiles in that order (so each tile's list is front to back); each pixel composites colour, depth and
 //! silhouette (Eq. 10–12) with f = min(0.99, o·exp(−‖p − μ₂D‖² / 2r₂D²)) (shifted to fade in from 0 at the 1/255
-//! edge, see `ALPHA_K`) and stops once the transmittance drops below 1e-4 (early termination, as 3DGS). The 16
-//! pixels of a tile are SIMD lanes: each splat of the list is applied to all of them branch-free (masks as 0/1
-//! factors, a polynomial `exp`), compiled for SSE2 and AVX2+FMA and picked at run time. Rows of tiles run in
-//! parallel (rayon).
+//! edge, see `ALPHA_K`) and stops once the transmittance drops below 1e-4 (early termination, as 3DGS).
+//!
+//! The CPU layout (why it is not the GPU's one-thread-per-pixel loop): a tile's per-pixel state lives in small
+//! padded buffers that stay in L1, and each splat of the tile's list visits only the rows of its own footprint,
+//! eight pixels of a row at a time as SIMD lanes (a pixel-sized splat, the usual one with r = D/f, is one vector
+//! per row). Walking every splat over every pixel of a tile instead wastes most lanes, and small tiles make each
+//! splat's data be gathered many times over. The lanes are branch-free (masks as 0/1 factors, a polynomial `exp`),
+//! compiled for SSE2 and AVX2+FMA and picked at run time. Rows of tiles run in parallel (rayon).
 //!
 //! Backward: for each pixel, the same splats are walked back to front from the stored final transmittance, recovering the transmittance by division
 //! (α ≤ 0.99 keeps that well conditioned) and the colour "behind" each splat by a running sum, which gives
@@ -24,8 +28,14 @@ use rayon::prelude::*;
 use super::frame::PinholeCamera;
 use super::model::{GaussianGrads, Gaussians, sigmoid};
 
-/// Tile side in pixels: small, because a CPU walks every splat of a tile for every pixel of it.
-pub const TILE: usize = 4;
+/// Tile side in pixels.
+pub const TILE: usize = 16;
+/// Pixels of a row processed together (one AVX2 vector, two SSE2 ones).
+const VL: usize = 8;
+/// Row stride of the tile buffers: padded so a segment of `VL` lanes starting at any column stays inside.
+const STRIDE: usize = TILE + VL;
+/// Pixels of a tile buffer (padding included).
+const TPX: usize = TILE * STRIDE;
 const ALPHA_MIN: f32 = 1.0 / 255.0;
 const ALPHA_MAX: f32 = 0.99;
 const T_MIN: f32 = 1e-4;
@@ -34,6 +44,8 @@ const T_MIN: f32 = 1e-4;
 const ALPHA_K: f32 = ALPHA_MAX / (ALPHA_MAX - ALPHA_MIN);
 /// Centres nearer than this to the camera plane are not drawn.
 pub const NEAR_M: f32 = 0.05;
+/// Lane offsets within a segment.
+const LANE_X: [f32; VL] = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0];
 
 /// e^x for the splat falloff (x in about [−6, 0]): 2^(x·log₂e) split into 2^n (exponent bits) · 2^f, |f| ≤ ½, with a
 /// degree-6 Taylor polynomial (relative error < 1e-6). libm's `expf` was a fifth of the render time. Forward and
@@ -52,21 +64,18 @@ pub fn fast_exp(x: f32) -> f32 {
     f32::from_bits((ni.wrapping_add(127) as u32).wrapping_shl(23)) * p
 }
 
-/// Pixels of a tile, processed as lanes: every splat of the tile's list is applied to all of them at once,
-/// branch-free, so the compiler vectorises the lane loops.
-const LANES: usize = TILE * TILE;
-
 /// The part of a splat the tile loops read, packed (40 bytes).
 #[derive(Debug, Clone, Copy, Default)]
 struct Lite {
     u: f32,
     v: f32,
     inv_2s2: f32,
-    power_min: f32,
     opacity: f32,
     color: [f32; 3],
     depth: f32,
     s: f32,
+    /// Footprint radius in pixels.
+    ext: f32,
 }
 
 impl From<&Splat> for Lite {
@@ -75,48 +84,108 @@ impl From<&Splat> for Lite {
             u: s.u,
             v: s.v,
             inv_2s2: s.inv_2s2,
-            power_min: s.power_min,
             opacity: s.opacity,
             color: s.color,
             depth: s.depth,
             s: s.s,
+            ext: s.ext,
         }
     }
 }
 
-/// Lane sums without reassociating a serial reduction (which would not vectorise): four partial sums.
+/// The `VL` lanes of `a` from index `i` (the buffers are padded, so every segment start is in range).
 #[inline(always)]
-fn lane_sum(a: &[f32; LANES]) -> f32 {
-    let mut s4 = [0f32; 4];
-    for chunk in a.chunks_exact(4) {
-        for j in 0..4 {
-            s4[j] += chunk[j];
+fn seg(a: &mut [f32; TPX], i: usize) -> &mut [f32; VL] {
+    let s: &mut [f32] = &mut a[i..i + VL];
+    s.try_into().expect("padded tile row")
+}
+
+/// The same, read-only.
+#[inline(always)]
+fn seg_ref(a: &[f32; TPX], i: usize) -> &[f32; VL] {
+    a[i..i + VL].try_into().expect("padded tile row")
+}
+
+/// The tile rows and first columns of the segments `sp`'s footprint covers in the tile at (`ox`, `oy`): rows
+/// `y0..=y1`, columns `x0..=x1` (tile-local; empty when `y0 > y1` or `x0 > x1`).
+#[inline(always)]
+fn footprint(sp: &Lite, ox: f32, oy: f32) -> (usize, usize, usize, usize) {
+    // A hair wider than the exact footprint: a pixel left out would only have α ≈ 0 (the fade-in), but none should be.
+    let e = sp.ext + 1e-3;
+    let lo = |c: f32| (c - e).ceil().max(0.0) as usize;
+    let hi = |c: f32| ((c + e).floor().min(TILE as f32 - 1.0)).max(-1.0) as isize;
+    let (x0, y0) = (lo(sp.u - ox), lo(sp.v - oy));
+    let (x1, y1) = (hi(sp.u - ox), hi(sp.v - oy));
+    if x1 < x0 as isize || y1 < y0 as isize {
+        return (1, 0, 1, 0);
+    }
+    (x0, x1 as usize, y0, y1 as usize)
+}
+
+/// Per-pixel forward state of one tile, in padded rows (`STRIDE` apart).
+struct TileOut {
+    t: [f32; TPX],
+    c: [[f32; TPX]; 3],
+    d: [f32; TPX],
+    walked: [f32; TPX],
+    /// 1 while the pixel is inside the image and still compositing.
+    live: [f32; TPX],
+}
+
+impl TileOut {
+    fn new() -> Box<TileOut> {
+        Box::new(TileOut { t: [1.0; TPX], c: [[0.0; TPX]; 3], d: [0.0; TPX], walked: [0.0; TPX], live: [0.0; TPX] })
+    }
+
+    /// Resets the buffers for the tile whose in-image part is `cols` × `rows` pixels.
+    fn reset(&mut self, cols: usize, rows: usize) {
+        self.t.fill(1.0);
+        for c in &mut self.c {
+            c.fill(0.0);
+        }
+        self.d.fill(0.0);
+        self.walked.fill(0.0);
+        self.live.fill(0.0);
+        for y in 0..rows {
+            self.live[y * STRIDE..y * STRIDE + cols].fill(1.0);
         }
     }
-    (s4[0] + s4[1]) + (s4[2] + s4[3])
+}
+
+/// Per-pixel backward state of one tile.
+struct TileBack {
+    t: [f32; TPX],
+    walked: [f32; TPX],
+    /// ∂L/∂(r, g, b, depth, silhouette) of each pixel.
+    gch: [[f32; TPX]; 5],
+    /// Colour, depth and silhouette composited behind the current splat.
+    acc: [[f32; TPX]; 5],
+}
+
+impl TileBack {
+    fn new() -> Box<TileBack> {
+        Box::new(TileBack { t: [1.0; TPX], walked: [0.0; TPX], gch: [[0.0; TPX]; 5], acc: [[0.0; TPX]; 5] })
+    }
 }
 
 /// The tile kernels compiled twice: for the baseline target (SSE2, 4 lanes a vector) and with AVX2 + FMA (8 lanes),
 /// chosen at run time; the release profile does not set `target-cpu`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn forward_tile_avx2(list: &[Lite], px: &[f32; LANES], py: &[f32; LANES], live: [f32; LANES]) -> TileOut {
-    forward_tile_body(list, px, py, live)
+fn forward_tile_avx2(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
+    forward_tile_body(list, ox, oy, o)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
-fn backward_tile_avx2(
+fn backward_tile_avx2<const FULL: bool, const SIL: bool>(
     list: &[Lite],
     grads: &mut [[f32; 8]],
-    px: &[f32; LANES],
-    py: &[f32; LANES],
-    walked: &[f32; LANES],
-    final_t: &[f32; LANES],
-    gch: &[[f32; LANES]; 5],
+    ox: f32,
+    oy: f32,
+    b: &mut TileBack,
 ) {
-    backward_tile_body(list, grads, px, py, walked, final_t, gch)
+    backward_tile_body::<FULL, SIL>(list, grads, ox, oy, b)
 }
 
 fn has_avx2() -> bool {
@@ -129,146 +198,228 @@ fn has_avx2() -> bool {
     false
 }
 
-fn forward_tile(list: &[Lite], px: &[f32; LANES], py: &[f32; LANES], live: [f32; LANES]) -> TileOut {
+fn forward_tile(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
-        return unsafe { forward_tile_avx2(list, px, py, live) };
+        return unsafe { forward_tile_avx2(list, ox, oy, o) };
     }
-    forward_tile_body(list, px, py, live)
+    forward_tile_body(list, ox, oy, o)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn backward_tile(
+/// `sil`: whether any pixel has a silhouette gradient (the losses here have none, which saves a channel).
+fn backward_tile<const FULL: bool>(
     list: &[Lite],
     grads: &mut [[f32; 8]],
-    px: &[f32; LANES],
-    py: &[f32; LANES],
-    walked: &[f32; LANES],
-    final_t: &[f32; LANES],
-    gch: &[[f32; LANES]; 5],
+    ox: f32,
+    oy: f32,
+    b: &mut TileBack,
+    sil: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
-        return unsafe { backward_tile_avx2(list, grads, px, py, walked, final_t, gch) };
+        return unsafe {
+            if sil {
+                backward_tile_avx2::<FULL, true>(list, grads, ox, oy, b)
+            } else {
+                backward_tile_avx2::<FULL, false>(list, grads, ox, oy, b)
+            }
+        };
     }
-    backward_tile_body(list, grads, px, py, walked, final_t, gch)
-}
-
-/// Pixel coordinates of tile (`tx`, `ty`) as lanes (row-major in the tile) and 1 where the pixel is in the image.
-fn tile_lanes(tx: usize, ty: usize, w: usize, h: usize) -> ([f32; LANES], [f32; LANES], [f32; LANES]) {
-    let (mut px, mut py, mut live) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
-    for l in 0..LANES {
-        let (x, y) = (tx * TILE + l % TILE, ty * TILE + l / TILE);
-        px[l] = x as f32;
-        py[l] = y as f32;
-        live[l] = if x < w && y < h { 1.0 } else { 0.0 };
+    if sil {
+        backward_tile_body::<FULL, true>(list, grads, ox, oy, b)
+    } else {
+        backward_tile_body::<FULL, false>(list, grads, ox, oy, b)
     }
-    (px, py, live)
 }
 
-/// Per-pixel forward state of one tile.
-struct TileOut {
-    t: [f32; LANES],
-    c: [[f32; LANES]; 3],
-    d: [f32; LANES],
-    walked: [f32; LANES],
-}
-
-/// Composites `list` (front to back) over the tile's pixels at (`px`, `py`); `live` is 1 for pixels inside the image.
+/// The falloff exp(−(dx² + dy²)/2s²) of `sp` is separable: exp(−dx²/2s²)·exp(−dy²/2s²). One entry's column
+/// factors (`gx`, by tile column, for the segments from `x0`) and row factors (`gy`, by tile row) cost a few vector
+/// `exp`s, after which a segment is a few multiplies: the per-pixel `exp` was most of the kernel's time.
 #[inline(always)]
-fn forward_tile_body(list: &[Lite], px: &[f32; LANES], py: &[f32; LANES], mut live: [f32; LANES]) -> TileOut {
-    let mut o = TileOut { t: [1.0; LANES], c: [[0.0; LANES]; 3], d: [0.0; LANES], walked: [0.0; LANES] };
-    for (n, sp) in list.iter().enumerate() {
-        let mut any = [0f32; LANES];
-        let next = (n + 1) as f32;
-        // Branch-free (masks as 0/1 factors), so that the lane loop vectorises.
-        for l in 0..LANES {
-            let (dx, dy) = (px[l] - sp.u, py[l] - sp.v);
-            let power = -(dx * dx + dy * dy) * sp.inv_2s2;
-            let raw = (sp.opacity * fast_exp(power.max(-80.0))).min(ALPHA_MAX);
-            let inside = ((power > sp.power_min) & (raw > ALPHA_MIN)) as u32 as f32;
-            let alpha = (raw - ALPHA_MIN) * ALPHA_K * inside;
-            let t = o.t[l];
-            let test_t = t * (1.0 - alpha);
-            // Early termination (3DGS): the splat that would take T below T_MIN ends the pixel, uncomposited.
-            let keep = (test_t >= T_MIN) as u32 as f32;
-            let on = live[l] * keep;
-            live[l] *= keep;
-            let wgt = alpha * t * on;
-            o.c[0][l] += sp.color[0] * wgt;
-            o.c[1][l] += sp.color[1] * wgt;
-            o.c[2][l] += sp.color[2] * wgt;
-            o.d[l] += sp.depth * wgt;
-            o.t[l] = on * test_t + (1.0 - on) * t;
-            let hit = on * inside;
-            o.walked[l] = hit * next + (1.0 - hit) * o.walked[l];
-            any[l] = live[l];
+fn falloff(sp: &Lite, ox: f32, oy: f32, x0: usize, x1: usize, gx: &mut [f32; STRIDE], gy: &mut [f32; TILE]) {
+    let mut x = x0;
+    while x <= x1 {
+        let fx = ox + x as f32 - sp.u;
+        let g: &mut [f32; VL] = (&mut gx[x..x + VL]).try_into().expect("padded row");
+        for l in 0..VL {
+            let dx = fx + LANE_X[l];
+            g[l] = fast_exp(-dx * dx * sp.inv_2s2);
         }
-        if lane_sum(&any) == 0.0 {
+        x += VL;
+    }
+    let fy = oy - sp.v;
+    for y in 0..TILE {
+        let dy = fy + y as f32;
+        gy[y] = fast_exp(-dy * dy * sp.inv_2s2);
+    }
+}
+
+/// Composites `list` (front to back) over the tile whose top-left pixel is (`ox`, `oy`), visiting each splat's
+/// footprint only. `o` comes reset ([`TileOut::reset`]).
+#[inline(always)]
+fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
+    let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE]);
+    for (n, sp) in list.iter().enumerate() {
+        // Early termination of the whole tile, checked now and then.
+        if n % 32 == 31 && lane_sum(&o.live) == 0.0 {
             break;
         }
+        let next = (n + 1) as f32;
+        let (x0, x1, y0, y1) = footprint(sp, ox, oy);
+        if y0 > y1 {
+            continue;
+        }
+        falloff(sp, ox, oy, x0, x1, &mut gx, &mut gy);
+        for y in y0..=y1 {
+            let gyo = gy[y] * sp.opacity;
+            let mut x = x0;
+            while x <= x1 {
+                let i = y * STRIDE + x;
+                let g = seg_ref_row(&gx, x);
+                let t = seg(&mut o.t, i);
+                let live = seg(&mut o.live, i);
+                let walked = seg(&mut o.walked, i);
+                let dep = seg(&mut o.d, i);
+                let [c0, c1, c2] = &mut o.c;
+                let (c0, c1, c2) = (seg(c0, i), seg(c1, i), seg(c2, i));
+                // Branch-free (masks as 0/1 factors), so that the lane loop vectorises. Outside the footprint
+                // o·G < 1/255, so α is 0 there without a separate test.
+                for l in 0..VL {
+                    let raw = (g[l] * gyo).min(ALPHA_MAX);
+                    let alpha = (raw - ALPHA_MIN).max(0.0) * ALPHA_K;
+                    let tl = t[l];
+                    let w0 = alpha * tl;
+                    // Early termination (3DGS): the splat that would take T below T_MIN ends the pixel, uncomposited.
+                    let on = live[l] * (((tl - w0) >= T_MIN) as u32 as f32);
+                    live[l] = on;
+                    let wgt = w0 * on;
+                    c0[l] += sp.color[0] * wgt;
+                    c1[l] += sp.color[1] * wgt;
+                    c2[l] += sp.color[2] * wgt;
+                    dep[l] += sp.depth * wgt;
+                    t[l] = tl - wgt;
+                    walked[l] = if wgt > 0.0 { next } else { walked[l] };
+                }
+                x += VL;
+            }
+        }
     }
-    o
 }
 
-/// The backward pass of one tile: walks `list` back to front from each pixel's last composited splat and adds
-/// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`).
-#[allow(clippy::too_many_arguments)]
+/// A segment of a row of column factors.
 #[inline(always)]
-fn backward_tile_body(
+fn seg_ref_row(a: &[f32; STRIDE], x: usize) -> &[f32; VL] {
+    a[x..x + VL].try_into().expect("padded row")
+}
+
+/// Sum of a buffer in `VL` partial sums (a serial sum would not vectorise).
+#[inline(always)]
+fn lane_sum(a: &[f32; TPX]) -> f32 {
+    let mut s = [0f32; VL];
+    for chunk in a.chunks_exact(VL) {
+        for l in 0..VL {
+            s[l] += chunk[l];
+        }
+    }
+    s.iter().sum()
+}
+
+/// The backward pass of one tile: walks `list` back to front from each pixel's last composited splat and writes
+/// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`). `b` holds each pixel's
+/// final transmittance in `t`, the number of entries it walked and its ∂L/∂(C, D, S) (0 for pixels to skip).
+/// Without `FULL` only what the pose needs (u, v, s, depth) is summed; without `SIL` the silhouette gradient is
+/// taken as zero.
+#[inline(always)]
+fn backward_tile_body<const FULL: bool, const SIL: bool>(
     list: &[Lite],
     grads: &mut [[f32; 8]],
-    px: &[f32; LANES],
-    py: &[f32; LANES],
-    walked: &[f32; LANES],
-    final_t: &[f32; LANES],
-    gch: &[[f32; LANES]; 5],
+    ox: f32,
+    oy: f32,
+    b: &mut TileBack,
 ) {
-    let n_max = walked.iter().fold(0f32, |a, &b| a.max(b)) as usize;
-    let mut t = *final_t;
-    // Colour, depth and silhouette composited behind the current splat.
-    let mut acc = [[0f32; LANES]; 5];
-    let mut e = [[0f32; LANES]; 8];
+    let nch = if SIL { 5 } else { 4 };
+    let n_max = (b.walked.iter().fold(0f32, |a, &w| a.max(w)) as usize).min(list.len());
+    for a in &mut b.acc {
+        a.fill(0.0);
+    }
+    let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE]);
     for m in (0..n_max).rev() {
         let sp = &list[m];
+        let (x0, x1, y0, y1) = footprint(sp, ox, oy);
+        if y0 > y1 {
+            grads[m] = [0.0; 8];
+            continue;
+        }
+        falloff(sp, ox, oy, x0, x1, &mut gx, &mut gy);
         let ch = [sp.color[0], sp.color[1], sp.color[2], sp.depth, 1.0];
         let k2 = 2.0 * sp.inv_2s2;
         let inv_s = 1.0 / sp.s;
         let mf = m as f32;
-        for l in 0..LANES {
-            let (dx, dy) = (px[l] - sp.u, py[l] - sp.v);
-            let q = dx * dx + dy * dy;
-            let power = -q * sp.inv_2s2;
-            let gauss = fast_exp(power.max(-80.0));
-            let raw = sp.opacity * gauss;
-            let rawc = raw.min(ALPHA_MAX);
-            let on = ((mf < walked[l]) & (power > sp.power_min) & (rawc > ALPHA_MIN)) as u32 as f32;
-            let alpha = (rawc - ALPHA_MIN) * ALPHA_K * on;
-            t[l] /= 1.0 - alpha;
-            let wgt = alpha * t[l];
-            let mut dl_dalpha = 0f32;
-            for c in 0..5 {
-                dl_dalpha += gch[c][l] * (ch[c] - acc[c][l]);
-                acc[c][l] = ch[c] * alpha + (1.0 - alpha) * acc[c][l];
+        let mut e = [[0f32; VL]; 8];
+        for y in y0..=y1 {
+            let dy = oy + y as f32 - sp.v;
+            let dy2 = dy * dy;
+            let gyr = gy[y];
+            let mut x = x0;
+            while x <= x1 {
+                let i = y * STRIDE + x;
+                let fx = ox + x as f32 - sp.u;
+                let gxs = seg_ref_row(&gx, x);
+                let t = seg(&mut b.t, i);
+                let walked = seg_ref(&b.walked, i);
+                let g = [
+                    seg_ref(&b.gch[0], i),
+                    seg_ref(&b.gch[1], i),
+                    seg_ref(&b.gch[2], i),
+                    seg_ref(&b.gch[3], i),
+                    seg_ref(&b.gch[4], i),
+                ];
+                let [a0, a1, a2, a3, a4] = &mut b.acc;
+                let acc = [seg(a0, i), seg(a1, i), seg(a2, i), seg(a3, i), seg(a4, i)];
+                for l in 0..VL {
+                    let dx = fx + LANE_X[l];
+                    let q = dx * dx + dy2;
+                    let gauss = gxs[l] * gyr;
+                    let raw = sp.opacity * gauss;
+                    let rawc = raw.min(ALPHA_MAX);
+                    let reached = (mf < walked[l]) as u32 as f32;
+                    let alpha = (rawc - ALPHA_MIN).max(0.0) * ALPHA_K * reached;
+                    t[l] /= 1.0 - alpha;
+                    let wgt = alpha * t[l];
+                    let mut dl_dalpha = 0f32;
+                    for c in 0..nch {
+                        let d = ch[c] - acc[c][l];
+                        dl_dalpha += g[c][l] * d;
+                        acc[c][l] += alpha * d;
+                    }
+                    dl_dalpha *= t[l];
+                    if FULL {
+                        e[4][l] += wgt * g[0][l];
+                        e[5][l] += wgt * g[1][l];
+                        e[6][l] += wgt * g[2][l];
+                    }
+                    e[7][l] += wgt * g[3][l];
+                    // α is linear in o·G between the clamps.
+                    let lin = reached * (((raw < ALPHA_MAX) & (raw > ALPHA_MIN)) as u32 as f32);
+                    let gg = dl_dalpha * ALPHA_K * lin;
+                    if FULL {
+                        e[3][l] += gg * gauss;
+                    }
+                    let dpow = gg * raw * k2;
+                    e[0][l] += dpow * dx;
+                    e[1][l] += dpow * dy;
+                    e[2][l] += dpow * q * inv_s;
+                }
+                x += VL;
             }
-            dl_dalpha *= t[l];
-            e[4][l] = wgt * gch[0][l];
-            e[5][l] = wgt * gch[1][l];
-            e[6][l] = wgt * gch[2][l];
-            e[7][l] = wgt * gch[3][l];
-            let lin = on * ((raw < ALPHA_MAX) as u32 as f32);
-            let g = dl_dalpha * ALPHA_K * lin;
-            e[3][l] = g * gauss;
-            let dpow = g * raw * k2;
-            e[0][l] = dpow * dx;
-            e[1][l] = dpow * dy;
-            e[2][l] = dpow * q * inv_s;
         }
         let out = &mut grads[m];
         for c in 0..8 {
-            out[c] += lane_sum(&e[c]);
+            // Pairwise, so the reduction does not serialise.
+            let s = &e[c];
+            out[c] = ((s[0] + s[1]) + (s[2] + s[3])) + ((s[4] + s[5]) + (s[6] + s[7]));
         }
     }
 }
@@ -281,8 +432,8 @@ struct Splat {
     /// Pixel-space standard deviation r₂D.
     s: f32,
     inv_2s2: f32,
-    /// ln(ALPHA_MIN / o): pixels with a lower exponent are outside the footprint (checked before `exp`).
-    power_min: f32,
+    /// Footprint radius in pixels: where o·exp(−d²/2s²) reaches 1/255.
+    ext: f32,
     depth: f32,
     opacity: f32,
     color: [f32; 3],
@@ -331,7 +482,7 @@ impl RenderOutput {
         self.splats.len()
     }
 
-    /// (tile entries, Gaussians walked per pixel on average): the renderer's work.
+    /// (tile entries, tile-list entries up to a pixel's last composited splat, on average): the renderer's work.
     pub fn work(&self) -> (usize, f64) {
         let walked: u64 = self.n_walked.iter().map(|&n| n as u64).sum();
         (self.entries.len(), walked as f64 / self.n_walked.len().max(1) as f64)
@@ -361,10 +512,10 @@ impl Renderer {
     fn project(&self, g: &Gaussians, rot: &Matrix3<f32>, tr: &Vector3<f32>) -> Vec<Splat> {
         let c = &self.camera;
         let (w, h) = (c.width as f32, c.height as f32);
-        let projected: Vec<Option<Splat>> = (0..g.len())
+        (0..g.len())
             .into_par_iter()
             .with_min_len(4096)
-            .map(|i| {
+            .filter_map(|i| {
                 let m = g.means[i];
                 let pc = rot * Vector3::new(m[0], m[1], m[2]) + tr;
                 if pc.z < NEAR_M || !pc.z.is_finite() {
@@ -388,7 +539,7 @@ impl Renderer {
                     v,
                     s,
                     inv_2s2: 0.5 / (s * s),
-                    power_min: (ALPHA_MIN / opacity).ln(),
+                    ext: extent,
                     depth: pc.z,
                     opacity,
                     color: g.colors[i],
@@ -396,13 +547,12 @@ impl Renderer {
                     id: i as u32,
                 })
             })
-            .collect();
-        projected.into_iter().flatten().collect()
+            .collect()
     }
 
     fn tile_range(&self, sp: &Splat) -> (usize, usize, usize, usize) {
         let (tw, th) = self.tiles();
-        let extent = sp.s * (2.0 * (sp.opacity / ALPHA_MIN).ln()).sqrt();
+        let extent = sp.ext + 1e-3;
         let clampi = |x: f32, hi: usize| (x.max(0.0) as usize).min(hi);
         let x0 = clampi(((sp.u - extent + 0.5) / TILE as f32).floor(), tw - 1);
         let x1 = clampi(((sp.u + extent + 0.5) / TILE as f32).floor(), tw - 1);
@@ -417,16 +567,18 @@ impl Renderer {
         let (tw, th) = self.tiles();
         let rot: Matrix3<f32> = t_camera_world.rotation.to_rotation_matrix().matrix().cast();
         let tr: Vector3<f32> = t_camera_world.translation.vector.cast();
-        let splats = self.project(g, &rot, &tr);
+        let mut splats = self.project(g, &rot, &tr);
 
-        // Bin into tiles (counting sort) in global depth order, so each tile's list comes out front to back
-        // without a sort per tile.
-        let mut order: Vec<u32> = (0..splats.len() as u32).collect();
-        order.par_sort_unstable_by(|&a, &b| {
-            splats[a as usize].depth.total_cmp(&splats[b as usize].depth).then(a.cmp(&b))
-        });
+        // Sort the splats themselves by depth (keys: positive f32 bits order as the values, then the index for a
+        // stable order), then bin into tiles (counting sort) in that order: each tile's list comes out front to back
+        // and reads the splats in increasing address order.
+        let mut keys: Vec<u64> =
+            splats.iter().enumerate().map(|(i, s)| ((s.depth.to_bits() as u64) << 32) | i as u64).collect();
+        keys.par_sort_unstable();
+        splats = keys.par_iter().with_min_len(4096).map(|&k| splats[(k & 0xffff_ffff) as usize]).collect();
         let mut counts = vec![0usize; tw * th + 1];
-        let ranges: Vec<(usize, usize, usize, usize)> = splats.iter().map(|s| self.tile_range(s)).collect();
+        let ranges: Vec<(usize, usize, usize, usize)> =
+            splats.par_iter().with_min_len(4096).map(|s| self.tile_range(s)).collect();
         for &(x0, x1, y0, y1) in &ranges {
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
@@ -440,12 +592,11 @@ impl Renderer {
         let offsets = counts;
         let mut fill = offsets.clone();
         let mut entries = vec![0u32; offsets[tw * th]];
-        for &j in &order {
-            let (x0, x1, y0, y1) = ranges[j as usize];
+        for (j, &(x0, x1, y0, y1)) in ranges.iter().enumerate() {
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
                     let k = ty * tw + tx;
-                    entries[fill[k]] = j;
+                    entries[fill[k]] = j as u32;
                     fill[k] += 1;
                 }
             }
@@ -466,25 +617,27 @@ impl Renderer {
             .enumerate()
             .for_each(|(ty, ((((col, dep), sil), ft), nw))| {
                 let mut local: Vec<Lite> = Vec::new();
+                let mut o = TileOut::new();
+                let rows_in = (h - ty * TILE).min(TILE);
                 for tx in 0..tw {
                     let k = ty * tw + tx;
+                    let cols_in = (w - tx * TILE).min(TILE);
                     local.clear();
                     local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| Lite::from(&splats[j as usize])));
-                    let (px, py, live) = tile_lanes(tx, ty, w, h);
-                    let o = forward_tile(&local, &px, &py, live);
-                    for l in 0..LANES {
-                        if live[l] == 0.0 {
-                            continue;
+                    o.reset(cols_in, rows_in);
+                    forward_tile(&local, (tx * TILE) as f32, (ty * TILE) as f32, &mut o);
+                    for ly in 0..rows_in {
+                        for lx in 0..cols_in {
+                            let b = ly * STRIDE + lx;
+                            let i = ly * w + tx * TILE + lx;
+                            col[3 * i] = o.c[0][b];
+                            col[3 * i + 1] = o.c[1][b];
+                            col[3 * i + 2] = o.c[2][b];
+                            dep[i] = o.d[b];
+                            sil[i] = 1.0 - o.t[b];
+                            ft[i] = o.t[b];
+                            nw[i] = o.walked[b] as u32;
                         }
-                        let (x, ly) = (tx * TILE + l % TILE, l / TILE);
-                        let i = ly * w + x;
-                        col[3 * i] = o.c[0][l];
-                        col[3 * i + 1] = o.c[1][l];
-                        col[3 * i + 2] = o.c[2][l];
-                        dep[i] = o.d[l];
-                        sil[i] = 1.0 - o.t[l];
-                        ft[i] = o.t[l];
-                        nw[i] = o.walked[l] as u32;
                     }
                 }
             });
@@ -501,6 +654,32 @@ impl Renderer {
         dl_depth: &[f32],
         dl_sil: &[f32],
     ) -> (GaussianGrads, PoseGrad) {
+        let sg = self.splat_grads::<true>(out, dl_color, dl_depth, dl_sil);
+        self.chain(g, out, &sg)
+    }
+
+    /// The gradient with respect to the camera pose alone (tracking): the same as [`Self::backward`]'s second half,
+    /// without the per-Gaussian colour and opacity terms.
+    pub fn backward_pose(&self, out: &RenderOutput, dl_color: &[f32], dl_depth: &[f32], dl_sil: &[f32]) -> PoseGrad {
+        let sg = self.splat_grads::<false>(out, dl_color, dl_depth, dl_sil);
+        let c = &self.camera;
+        out.splats
+            .par_iter()
+            .zip(sg.par_iter())
+            .with_min_len(4096)
+            .map(|(sp, e)| pose_of(&splat_chain(c, sp, e).0, &sp.pc))
+            .reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]))
+    }
+
+    /// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every splat of `out` (colour and opacity left 0 without `FULL`).
+    fn splat_grads<const FULL: bool>(
+        &self,
+        out: &RenderOutput,
+        dl_color: &[f32],
+        dl_depth: &[f32],
+        dl_sil: &[f32],
+    ) -> Vec<[f32; 8]> {
+        let sil = dl_sil.iter().any(|&v| v != 0.0);
         let (w, h) = (out.width, out.height);
         let (tw, th) = self.tiles();
         // Per-entry gradients: [du, dv, ds, d_opacity, dr, dg, db, d_depth].
@@ -517,36 +696,42 @@ impl Renderer {
             rows.into_par_iter().enumerate().for_each(|(ty, row)| {
                 let base = out.offsets[ty * tw];
                 let mut local: Vec<Lite> = Vec::new();
+                let mut b = TileBack::new();
+                let rows_in = (h - ty * TILE).min(TILE);
                 for tx in 0..tw {
                     let k = ty * tw + tx;
-                    let (a, b) = (out.offsets[k], out.offsets[k + 1]);
-                    let (px, py, live) = tile_lanes(tx, ty, w, h);
-                    let mut walked = [0f32; LANES];
-                    let mut final_t = [1f32; LANES];
-                    let mut gch = [[0f32; LANES]; 5];
+                    let (lo, hi) = (out.offsets[k], out.offsets[k + 1]);
+                    let cols_in = (w - tx * TILE).min(TILE);
+                    b.t.fill(1.0);
+                    b.walked.fill(0.0);
+                    for gc in &mut b.gch {
+                        gc.fill(0.0);
+                    }
                     let mut any = false;
-                    for l in 0..LANES {
-                        if live[l] == 0.0 {
-                            continue;
+                    for ly in 0..rows_in {
+                        for lx in 0..cols_in {
+                            let i = (ty * TILE + ly) * w + tx * TILE + lx;
+                            let gp =
+                                [dl_color[3 * i], dl_color[3 * i + 1], dl_color[3 * i + 2], dl_depth[i], dl_sil[i]];
+                            if out.n_walked[i] == 0 || gp == [0.0; 5] {
+                                continue;
+                            }
+                            let bi = ly * STRIDE + lx;
+                            b.walked[bi] = out.n_walked[i] as f32;
+                            b.t[bi] = out.final_t[i];
+                            for c in 0..5 {
+                                b.gch[c][bi] = gp[c];
+                            }
+                            any = true;
                         }
-                        let i = (ty * TILE + l / TILE) * w + tx * TILE + l % TILE;
-                        let g = [dl_color[3 * i], dl_color[3 * i + 1], dl_color[3 * i + 2], dl_depth[i], dl_sil[i]];
-                        if out.n_walked[i] == 0 || g == [0.0; 5] {
-                            continue;
-                        }
-                        walked[l] = out.n_walked[i] as f32;
-                        final_t[l] = out.final_t[i];
-                        for c in 0..5 {
-                            gch[c][l] = g[c];
-                        }
-                        any = true;
                     }
                     if !any {
                         continue;
                     }
                     local.clear();
-                    local.extend(out.entries[a..b].iter().map(|&j| Lite::from(&out.splats[j as usize])));
-                    backward_tile(&local, &mut row[a - base..b - base], &px, &py, &walked, &final_t, &gch);
+                    local.extend(out.entries[lo..hi].iter().map(|&j| Lite::from(&out.splats[j as usize])));
+                    let ent = &mut row[lo - base..hi - base];
+                    backward_tile::<FULL>(&local, ent, (tx * TILE) as f32, (ty * TILE) as f32, &mut b, sil);
                 }
             });
         }
@@ -560,7 +745,11 @@ impl Renderer {
             }
         }
 
-        // Chain through the projection.
+        sg
+    }
+
+    /// Chains the per-splat gradients `sg` through the projection to every Gaussian parameter and the pose.
+    fn chain(&self, g: &Gaussians, out: &RenderOutput, sg: &[[f32; 8]]) -> (GaussianGrads, PoseGrad) {
         let c = &self.camera;
         let rt = out.rot.transpose();
         #[allow(clippy::type_complexity)]
@@ -570,26 +759,10 @@ impl Renderer {
             .zip(sg.par_iter())
             .with_min_len(1024)
             .map(|(sp, e)| {
-                let [x, y, z] = sp.pc;
-                let inv_z = 1.0 / z;
-                let gx = e[0] * c.fx * inv_z;
-                let gy = e[1] * c.fy * inv_z;
-                let gz =
-                    -e[0] * c.fx * x * inv_z * inv_z - e[1] * c.fy * y * inv_z * inv_z + e[7] - e[2] * sp.s * inv_z;
-                let gpc = Vector3::new(gx, gy, gz);
+                let (gpc, g_logr) = splat_chain(c, sp, e);
                 let gm = rt * gpc;
-                let g_logr = e[2] * sp.s;
                 let g_logit = e[3] * sp.opacity * (1.0 - sp.opacity);
-                let p = Vector3::new(x as f64, y as f64, z as f64);
-                let gp: Vector3<f64> = gpc.cast();
-                let rho_phi = p.cross(&gp);
-                (
-                    [gm.x, gm.y, gm.z],
-                    g_logr,
-                    g_logit,
-                    [e[4], e[5], e[6]],
-                    [gp.x, gp.y, gp.z, rho_phi.x, rho_phi.y, rho_phi.z],
-                )
+                ([gm.x, gm.y, gm.z], g_logr, g_logit, [e[4], e[5], e[6]], pose_of(&gpc, &sp.pc))
             })
             .collect();
         let mut grads = GaussianGrads::zeros(g.len());
@@ -606,6 +779,24 @@ impl Renderer {
         }
         (grads, pose)
     }
+}
+
+/// ∂L/∂p_c (the centre in the camera frame) and ∂L/∂ln r of a splat from its ∂L/∂(u, v, s, ·, ·, ·, ·, depth).
+fn splat_chain(c: &PinholeCamera, sp: &Splat, e: &[f32; 8]) -> (Vector3<f32>, f32) {
+    let [x, y, z] = sp.pc;
+    let inv_z = 1.0 / z;
+    let gx = e[0] * c.fx * inv_z;
+    let gy = e[1] * c.fy * inv_z;
+    let gz = -e[0] * c.fx * x * inv_z * inv_z - e[1] * c.fy * y * inv_z * inv_z + e[7] - e[2] * sp.s * inv_z;
+    (Vector3::new(gx, gy, gz), e[2] * sp.s)
+}
+
+/// The pose gradient (ρ, φ) of one splat: ∂p_c/∂ρ = I, ∂p_c/∂φ = −[p_c]×.
+fn pose_of(gpc: &Vector3<f32>, pc: &[f32; 3]) -> [f64; 6] {
+    let p = Vector3::new(pc[0] as f64, pc[1] as f64, pc[2] as f64);
+    let gp: Vector3<f64> = gpc.cast();
+    let rho_phi = p.cross(&gp);
+    [gp.x, gp.y, gp.z, rho_phi.x, rho_phi.y, rho_phi.z]
 }
 
 #[cfg(test)]
@@ -695,6 +886,17 @@ mod tests {
             assert!(err < 2e-2, "pose {k}: numeric {num}, analytic {}", gpose[k]);
         }
         eprintln!("worst relative error {worst:.2e}");
+        // The pose-only pass gives the same pose gradient.
+        let gp2 = r.backward_pose(&out, &wc, &wd, &ws);
+        for k in 0..6 {
+            assert!((gp2[k] - gpose[k]).abs() <= 1e-6 * (1.0 + gpose[k].abs()), "pose {k}: {} vs {}", gp2[k], gpose[k]);
+        }
+        let zero = vec![0f32; n];
+        let (_, gp_nosil) = r.backward(&g, &out, &wc, &wd, &zero);
+        let gp3 = r.backward_pose(&out, &wc, &wd, &zero);
+        for k in 0..6 {
+            assert!((gp3[k] - gp_nosil[k]).abs() <= 1e-6 * (1.0 + gp_nosil[k].abs()), "pose {k} without silhouette");
+        }
     }
 
     #[test]

@@ -84,7 +84,7 @@ pub fn track(
         if it == iterations {
             break;
         }
-        let (_, gp) = renderer.backward(g, &out, &dl_c, &dl_d, &zero_s);
+        let gp = renderer.backward_pose(&out, &dl_c, &dl_d, &zero_s);
         let k = (it + 1) as i32;
         let mut step = [0f64; 6];
         for j in 0..6 {
