@@ -9,15 +9,19 @@
 //! The CPU layout (why it is not the GPU's one-thread-per-pixel loop): a tile's per-pixel state lives in small
 //! padded buffers that stay in L1, and each splat of the tile's list visits only the rows of its own footprint,
 //! eight pixels of a row at a time as SIMD lanes (a pixel-sized splat, the usual one with r = D/f, is one vector
-//! per row). Walking every splat over every pixel of a tile instead wastes most lanes, and small tiles make each
-//! splat's data be gathered many times over. The lanes are branch-free (masks as 0/1 factors, a polynomial `exp`),
-//! compiled for SSE2 and AVX2+FMA and picked at run time. Rows of tiles run in parallel (rayon).
+//! per row). The falloff is separable, exp(−dx²/2s²)·exp(−dy²/2s²), so the `exp`s (a polynomial) are computed once
+//! per splat and tile, and a lane costs a few multiplies. The lanes are branch-free (masks as 0/1 factors),
+//! compiled for SSE2 and AVX2+FMA and picked at run time; rows of tiles run in parallel (rayon). The earlier 4×4
+//! tiles with the 16 pixels as lanes wasted most lanes on splats that touch a few of them and gathered each splat
+//! nine times a render: this layout is 2.3× faster at 640×480.
 //!
-//! Backward: for each pixel, the same splats are walked back to front from the stored final transmittance, recovering the transmittance by division
-//! (α ≤ 0.99 keeps that well conditioned) and the colour "behind" each splat by a running sum, which gives
-//! ∂L/∂α, ∂L/∂c, ∂L/∂d per (tile, splat) entry; entries are summed per splat, then chained through the projection to
-//! the centre, log radius, opacity logit and colour, and to a left se(3) perturbation of the camera pose:
-//! `T_camera_world ← Exp(ξ) · T_camera_world`, ξ = (ρ, φ), so ∂p_c/∂ρ = I and ∂p_c/∂φ = −[p_c]×.
+//! Backward: for each pixel, the same splats are walked back to front from the stored final transmittance,
+//! recovering the transmittance by division (α ≤ 0.99 keeps that well conditioned) and the colour "behind" each
+//! splat by a running sum, which gives ∂L/∂α, ∂L/∂c, ∂L/∂d per (tile, splat) entry; entries are summed per splat,
+//! then chained through the projection to the centre, log radius, opacity logit and colour, and to a left se(3)
+//! perturbation of the camera pose:
+//! `T_camera_world ← Exp(ξ) · T_camera_world`, ξ = (ρ, φ), so ∂p_c/∂ρ = I and ∂p_c/∂φ = −[p_c]×. Tracking takes
+//! the pose-only variant ([`Renderer::backward_pose`]), which skips the colour and opacity sums.
 
 // The lane loops index several arrays in lockstep by lane: explicit indices keep them vectorisable and readable.
 #![allow(clippy::needless_range_loop)]
