@@ -2,6 +2,8 @@
 //! parametrisation the optimiser works in (log radius, opacity logit, raw colour), so that a GPU backend can upload
 //! the arrays as they are and the CPU renderer reads them with unit stride.
 
+use rayon::prelude::*;
+
 /// Isotropic Gaussians (centre μ, radius r, opacity o, view-independent RGB c; §3.2).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Gaussians {
@@ -144,17 +146,25 @@ impl Adam {
         let (b1, b2) = (0.9f32, 0.999f32);
         let c1 = 1.0 - b1.powi(self.t);
         let c2 = 1.0 - b2.powi(self.t);
-        for i in 0..x.len() {
-            let gi = g[i];
-            if gi == 0.0 && self.m[i] == 0.0 {
-                continue;
-            }
-            self.m[i] = b1 * self.m[i] + (1.0 - b1) * gi;
-            self.v[i] = b2 * self.v[i] + (1.0 - b2) * gi * gi;
-            let mh = self.m[i] / c1;
-            let vh = self.v[i] / c2;
-            x[i] -= lr * mh / (vh.sqrt() + 1e-15);
-        }
+        // A few thousand parameters a task: the map has up to millions.
+        const CHUNK: usize = 8192;
+        x.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks(CHUNK))
+            .zip(self.m.par_chunks_mut(CHUNK))
+            .zip(self.v.par_chunks_mut(CHUNK))
+            .for_each(|(((x, g), m), v)| {
+                for i in 0..x.len() {
+                    let gi = g[i];
+                    if gi == 0.0 && m[i] == 0.0 {
+                        continue;
+                    }
+                    m[i] = b1 * m[i] + (1.0 - b1) * gi;
+                    v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
+                    let mh = m[i] / c1;
+                    let vh = v[i] / c2;
+                    x[i] -= lr * mh / (vh.sqrt() + 1e-15);
+                }
+            });
     }
 }
 

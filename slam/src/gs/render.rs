@@ -748,7 +748,6 @@ impl Renderer {
                 s[c] += e[c];
             }
         }
-
         sg
     }
 
@@ -769,18 +768,19 @@ impl Renderer {
                 ([gm.x, gm.y, gm.z], g_logr, g_logit, [e[4], e[5], e[6]], pose_of(&gpc, &sp.pc))
             })
             .collect();
-        let mut grads = GaussianGrads::zeros(g.len());
-        let mut pose = [0f64; 6];
-        for (sp, (gm, glr, glo, gcol, gpose)) in out.splats.iter().zip(per) {
-            let i = sp.id as usize;
-            grads.means[i] = gm;
-            grads.log_radius[i] = glr;
-            grads.opacity_logit[i] = glo;
-            grads.colors[i] = gcol;
-            for k in 0..6 {
-                pose[k] += gpose[k];
-            }
+        // Each Gaussian gathers from its splat (if it has one), in parallel.
+        let mut inv = vec![u32::MAX; g.len()];
+        for (k, sp) in out.splats.iter().enumerate() {
+            inv[sp.id as usize] = k as u32;
         }
+        let pick = |i: usize| per.get(inv[i] as usize);
+        let grads = GaussianGrads {
+            means: (0..g.len()).into_par_iter().map(|i| pick(i).map_or([0.0; 3], |p| p.0)).collect(),
+            log_radius: (0..g.len()).into_par_iter().map(|i| pick(i).map_or(0.0, |p| p.1)).collect(),
+            opacity_logit: (0..g.len()).into_par_iter().map(|i| pick(i).map_or(0.0, |p| p.2)).collect(),
+            colors: (0..g.len()).into_par_iter().map(|i| pick(i).map_or([0.0; 3], |p| p.3)).collect(),
+        };
+        let pose = per.par_iter().map(|p| p.4).reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]));
         (grads, pose)
     }
 }
