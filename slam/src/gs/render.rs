@@ -477,6 +477,8 @@ pub struct RenderOutput {
     /// Entries (splat indices) of tile k are `entries[offsets[k]..offsets[k + 1]]`, front to back.
     offsets: Vec<usize>,
     entries: Vec<u32>,
+    /// `splats` packed for the tile loops, same order.
+    lites: Vec<Lite>,
     rot: Matrix3<f32>,
 }
 
@@ -554,15 +556,15 @@ impl Renderer {
             .collect()
     }
 
-    fn tile_range(&self, sp: &Splat) -> (usize, usize, usize, usize) {
+    fn tile_range(&self, sp: &Splat) -> [u32; 4] {
         let (tw, th) = self.tiles();
         let extent = sp.ext + 1e-3;
-        let clampi = |x: f32, hi: usize| (x.max(0.0) as usize).min(hi);
+        let clampi = |x: f32, hi: usize| (x.max(0.0) as usize).min(hi) as u32;
         let x0 = clampi(((sp.u - extent + 0.5) / TILE as f32).floor(), tw - 1);
         let x1 = clampi(((sp.u + extent + 0.5) / TILE as f32).floor(), tw - 1);
         let y0 = clampi(((sp.v - extent + 0.5) / TILE as f32).floor(), th - 1);
         let y1 = clampi(((sp.v + extent + 0.5) / TILE as f32).floor(), th - 1);
-        (x0, x1, y0, y1)
+        [x0, x1, y0, y1]
     }
 
     /// Renders colour, depth and silhouette of `g` seen from `t_camera_world`.
@@ -580,10 +582,12 @@ impl Renderer {
             splats.iter().enumerate().map(|(i, s)| ((s.depth.to_bits() as u64) << 32) | i as u64).collect();
         keys.par_sort_unstable();
         splats = keys.par_iter().with_min_len(4096).map(|&k| splats[(k & 0xffff_ffff) as usize]).collect();
+        // The tile loops' part of each splat, packed: the lists gather from this smaller array.
+        let lites: Vec<Lite> = splats.par_iter().with_min_len(4096).map(Lite::from).collect();
         let mut counts = vec![0usize; tw * th + 1];
-        let ranges: Vec<(usize, usize, usize, usize)> =
-            splats.par_iter().with_min_len(4096).map(|s| self.tile_range(s)).collect();
-        for &(x0, x1, y0, y1) in &ranges {
+        let ranges: Vec<[u32; 4]> = splats.par_iter().with_min_len(4096).map(|s| self.tile_range(s)).collect();
+        for &[x0, x1, y0, y1] in &ranges {
+            let (x0, x1, y0, y1) = (x0 as usize, x1 as usize, y0 as usize, y1 as usize);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
                     counts[ty * tw + tx + 1] += 1;
@@ -596,7 +600,8 @@ impl Renderer {
         let offsets = counts;
         let mut fill = offsets.clone();
         let mut entries = vec![0u32; offsets[tw * th]];
-        for (j, &(x0, x1, y0, y1)) in ranges.iter().enumerate() {
+        for (j, &[x0, x1, y0, y1]) in ranges.iter().enumerate() {
+            let (x0, x1, y0, y1) = (x0 as usize, x1 as usize, y0 as usize, y1 as usize);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
                     let k = ty * tw + tx;
@@ -627,7 +632,7 @@ impl Renderer {
                     let k = ty * tw + tx;
                     let cols_in = (w - tx * TILE).min(TILE);
                     local.clear();
-                    local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| Lite::from(&splats[j as usize])));
+                    local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| lites[j as usize]));
                     o.reset(cols_in, rows_in);
                     forward_tile(&local, (tx * TILE) as f32, (ty * TILE) as f32, &mut o);
                     for ly in 0..rows_in {
@@ -645,7 +650,20 @@ impl Renderer {
                     }
                 }
             });
-        RenderOutput { width: w, height: h, color, depth, silhouette, final_t, n_walked, splats, offsets, entries, rot }
+        RenderOutput {
+            width: w,
+            height: h,
+            color,
+            depth,
+            silhouette,
+            final_t,
+            n_walked,
+            splats,
+            offsets,
+            entries,
+            lites,
+            rot,
+        }
     }
 
     /// The gradients of a loss L with respect to every Gaussian parameter and the camera pose, given ∂L/∂C (RGB,
@@ -733,7 +751,7 @@ impl Renderer {
                         continue;
                     }
                     local.clear();
-                    local.extend(out.entries[lo..hi].iter().map(|&j| Lite::from(&out.splats[j as usize])));
+                    local.extend(out.entries[lo..hi].iter().map(|&j| out.lites[j as usize]));
                     let ent = &mut row[lo - base..hi - base];
                     backward_tile::<FULL>(&local, ent, (tx * TILE) as f32, (ty * TILE) as f32, &mut b, sil);
                 }
