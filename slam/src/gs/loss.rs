@@ -177,21 +177,32 @@ pub fn ssim_loss(
             let mut d_mu = vec![0f32; w * h];
             let mut d_sxx = vec![0f32; w * h];
             let mut d_sxy = vec![0f32; w * h];
-            let mut ssim_sum = 0f64;
-            for i in 0..w * h {
-                let (ux, uy) = (mx[i], my[i]);
-                let a1 = 2.0 * ux * uy + c1;
-                let a2 = 2.0 * (sxy[i] - ux * uy) + c2;
-                let b1 = ux * ux + uy * uy + c1;
-                let b2 = (sxx[i] - ux * ux) + (syy[i] - uy * uy) + c2;
-                let bb = b1 * b2;
-                let s = a1 * a2 / bb;
-                ssim_sum += s as f64;
-                // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (μx, E[x²], E[xy] independent), written without dividing by A1, A2.
-                d_mu[i] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
-                d_sxx[i] = -s / b2;
-                d_sxy[i] = 2.0 * a1 / bb;
-            }
+            // Rows in parallel.
+            let ssim_sum: f64 = d_mu
+                .par_chunks_mut(w)
+                .zip(d_sxx.par_chunks_mut(w))
+                .zip(d_sxy.par_chunks_mut(w))
+                .enumerate()
+                .map(|(v, ((dm, dxx), dxy))| {
+                    let mut sum = 0f64;
+                    for u in 0..w {
+                        let i = v * w + u;
+                        let (ux, uy) = (mx[i], my[i]);
+                        let a1 = 2.0 * ux * uy + c1;
+                        let a2 = 2.0 * (sxy[i] - ux * uy) + c2;
+                        let b1 = ux * ux + uy * uy + c1;
+                        let b2 = (sxx[i] - ux * ux) + (syy[i] - uy * uy) + c2;
+                        let bb = b1 * b2;
+                        let s = a1 * a2 / bb;
+                        sum += s as f64;
+                        // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (μx, E[x²], E[xy] independent), without dividing by A1, A2.
+                        dm[u] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
+                        dxx[u] = -s / b2;
+                        dxy[u] = 2.0 * a1 / bb;
+                    }
+                    sum
+                })
+                .sum();
             let mut gc = Vec::new();
             if weight != 0.0 {
                 // The adjoint of zero-padded filtering with a symmetric window is the same filtering.
