@@ -97,16 +97,16 @@ impl From<&Splat> for Lite {
     }
 }
 
-/// The `VL` lanes of `a` from index `i` (the buffers are padded, so every segment start is in range).
+/// The `VL` lanes of `a` from index `i` (the tile buffers and the column factors are padded, so every segment
+/// start is in range).
 #[inline(always)]
-fn seg(a: &mut [f32; TPX], i: usize) -> &mut [f32; VL] {
-    let s: &mut [f32] = &mut a[i..i + VL];
-    s.try_into().expect("padded tile row")
+fn seg(a: &mut [f32], i: usize) -> &mut [f32; VL] {
+    (&mut a[i..i + VL]).try_into().expect("padded tile row")
 }
 
 /// The same, read-only.
 #[inline(always)]
-fn seg_ref(a: &[f32; TPX], i: usize) -> &[f32; VL] {
+fn seg_ref(a: &[f32], i: usize) -> &[f32; VL] {
     a[i..i + VL].try_into().expect("padded tile row")
 }
 
@@ -246,7 +246,7 @@ fn falloff(sp: &Lite, ox: f32, oy: f32, x0: usize, x1: usize, gx: &mut [f32; STR
     let mut x = x0;
     while x <= x1 {
         let fx = ox + x as f32 - sp.u;
-        let g: &mut [f32; VL] = (&mut gx[x..x + VL]).try_into().expect("padded row");
+        let g = seg(gx, x);
         for l in 0..VL {
             let dx = fx + LANE_X[l];
             g[l] = fast_exp(-dx * dx * sp.inv_2s2);
@@ -281,7 +281,7 @@ fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
             let mut x = x0;
             while x <= x1 {
                 let i = y * STRIDE + x;
-                let g = seg_ref_row(&gx, x);
+                let g = seg_ref(&gx, x);
                 let t = seg(&mut o.t, i);
                 let live = seg(&mut o.live, i);
                 let walked = seg(&mut o.walked, i);
@@ -310,12 +310,6 @@ fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
             }
         }
     }
-}
-
-/// A segment of a row of column factors.
-#[inline(always)]
-fn seg_ref_row(a: &[f32; STRIDE], x: usize) -> &[f32; VL] {
-    a[x..x + VL].try_into().expect("padded row")
 }
 
 /// Sum of a buffer in `VL` partial sums (a serial sum would not vectorise).
@@ -370,7 +364,7 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
             while x <= x1 {
                 let i = y * STRIDE + x;
                 let fx = ox + x as f32 - sp.u;
-                let gxs = seg_ref_row(&gx, x);
+                let gxs = seg_ref(&gx, x);
                 let t = seg(&mut b.t, i);
                 let walked = seg_ref(&b.walked, i);
                 let g = [
