@@ -86,8 +86,10 @@ fn bench(c: &mut Criterion) {
         g.bench_function("map_update", |b| {
             b.iter_batched(|| mapper.clone(), |mut m| m.update(&next, &pose(6), &cfg), BatchSize::LargeInput)
         });
+        // Into a reused output, as the tracking and mapping loops render.
+        let mut out = mapper.renderer.render(&mapper.gaussians, &pose(6).inverse());
         g.bench_function("render_forward", |b| {
-            b.iter(|| mapper.renderer.render(&mapper.gaussians, &pose(6).inverse()))
+            b.iter(|| mapper.renderer.render_into(&mapper.gaussians, &pose(6).inverse(), &mut out))
         });
         g.finish();
     }

@@ -113,14 +113,14 @@ fn main() {
                 })
                 .fold(f64::INFINITY, f64::min)
         };
-        let out = rd.render(g, &t_cw);
+        let mut out = rd.render(g, &t_cw);
         let ms_r = min_ms(&mut || {
             std::hint::black_box(rd.render(g, &t_cw));
         });
         let n = frame.camera.pixels();
         let (dc, dd, ds) = (vec![0.01f32; 3 * n], vec![0.01f32; n], vec![0f32; n]);
         let ms_b = min_ms(&mut || {
-            std::hint::black_box(rd.backward(g, &out, &dc, &dd, &ds));
+            std::hint::black_box(rd.backward(g, &mut out, &dc, &dd, &ds));
         });
         let mut gc = vec![0f32; 3 * n];
         let ms_s = min_ms(&mut || {

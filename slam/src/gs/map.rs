@@ -16,8 +16,8 @@ use nalgebra::{Isometry3, Point3};
 
 use super::frame::{Frame, fill_all, fill_holes};
 use super::loss::{gradient_loss, l1_loss, ssim_loss};
-use super::model::{Adam, Gaussians, sigmoid};
-use super::render::Renderer;
+use super::model::{Adam, GaussianGrads, Gaussians, sigmoid};
+use super::render::{RenderOutput, Renderer};
 use super::{GsConfig, MapConfig};
 
 /// A mapped frame kept for later optimisation.
@@ -53,13 +53,7 @@ pub struct Mapper {
 }
 
 /// The map loss of one view (Eq. 23 without the opacity term) and its pixel gradients.
-fn map_view_loss(
-    out: &super::render::RenderOutput,
-    frame: &Frame,
-    cfg: &GsConfig,
-    dl_c: &mut [f32],
-    dl_d: &mut [f32],
-) -> f64 {
+fn map_view_loss(out: &RenderOutput, frame: &Frame, cfg: &GsConfig, dl_c: &mut [f32], dl_d: &mut [f32]) -> f64 {
     let mc = &cfg.map;
     let (w, h) = (out.width, out.height);
     dl_c.fill(0.0);
@@ -92,9 +86,10 @@ fn optimise(
     let n = gaussians.len();
     let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
+    let (mut out, mut gr) = (RenderOutput::default(), GaussianGrads::default());
     for &k in schedule {
         let (view, pose, is_current) = views[k];
-        let out = renderer.render(gaussians, &pose);
+        renderer.render_into(gaussians, &pose, &mut out);
         let loss = map_view_loss(&out, view, cfg, &mut dl_c, &mut dl_d);
         if is_current {
             if loss_first.is_nan() {
@@ -102,7 +97,7 @@ fn optimise(
             }
             loss_last = loss;
         }
-        let (mut gr, _) = renderer.backward(gaussians, &out, &dl_c, &dl_d, &zero_s);
+        renderer.backward_into(gaussians, &mut out, &dl_c, &dl_d, &zero_s, &mut gr);
         // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians.
         if mc.alpha_opacity > 0.0 && n > 0 {
             let k = mc.alpha_opacity / n as f32;

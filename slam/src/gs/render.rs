@@ -339,6 +339,8 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
 ) {
     let nch = if SIL { 5 } else { 4 };
     let n_max = (b.walked.iter().fold(0f32, |a, &w| a.max(w)) as usize).min(list.len());
+    // Entries no pixel reached have no gradient.
+    grads[n_max..].fill([0.0; 8]);
     for a in &mut b.acc {
         a.fill(0.0);
     }
@@ -453,8 +455,27 @@ pub fn perturb(t_camera_world: &Isometry3<f64>, xi: &[f64; 6]) -> Isometry3<f64>
     d * t_camera_world
 }
 
+/// The working arrays of a render and its backward pass, kept with the output so that a loop that renders into
+/// the same [`RenderOutput`] ([`Renderer::render_into`]) allocates nothing per iteration: fresh multi-megabyte
+/// buffers every iteration cost ≈9 % of a map update at 640×480 in page faults alone.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    /// Every Gaussian's splat, `None` where it is not drawn (index = map index).
+    raw: Vec<Option<Splat>>,
+    keys: Vec<u64>,
+    ranges: Vec<[u32; 4]>,
+    fill: Vec<usize>,
+    /// Per tile entry, then per splat: ∂L/∂(u, v, s, opacity, r, g, b, depth).
+    entry_grads: Vec<[f32; 8]>,
+    splat_grads: Vec<[f32; 8]>,
+    /// Per splat: ∂L/∂(mean, log radius, opacity logit, colour).
+    chained: Vec<([f32; 3], f32, f32, [f32; 3])>,
+    /// Map index → splat index (`u32::MAX`: not drawn).
+    inv: Vec<u32>,
+}
+
 /// One rendered view and what the backward pass needs of it.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct RenderOutput {
     pub width: usize,
     pub height: usize,
@@ -474,6 +495,7 @@ pub struct RenderOutput {
     /// `splats` packed for the tile loops, same order.
     lites: Vec<Lite>,
     rot: Matrix3<f32>,
+    scratch: Scratch,
 }
 
 impl RenderOutput {
@@ -509,45 +531,44 @@ impl Renderer {
         (self.camera.width.div_ceil(TILE), self.camera.height.div_ceil(TILE))
     }
 
-    fn project(&self, g: &Gaussians, rot: &Matrix3<f32>, tr: &Vector3<f32>) -> Vec<Splat> {
+    /// Projects every Gaussian into `raw` (`None` where it is not drawn). An indexed map, so that rayon writes
+    /// straight into `raw`'s reused capacity (a `filter_map` collect goes through per-thread lists).
+    fn project(&self, g: &Gaussians, rot: &Matrix3<f32>, tr: &Vector3<f32>, raw: &mut Vec<Option<Splat>>) {
         let c = &self.camera;
         let (w, h) = (c.width as f32, c.height as f32);
-        (0..g.len())
-            .into_par_iter()
-            .with_min_len(4096)
-            .filter_map(|i| {
-                let m = g.means[i];
-                let pc = rot * Vector3::new(m[0], m[1], m[2]) + tr;
-                if pc.z < NEAR_M || !pc.z.is_finite() {
-                    return None;
-                }
-                let opacity = sigmoid(g.opacity_logit[i]);
-                if opacity < ALPHA_MIN {
-                    return None;
-                }
-                let inv_z = 1.0 / pc.z;
-                let u = c.fx * pc.x * inv_z + c.cx;
-                let v = c.fy * pc.y * inv_z + c.cy;
-                let s = (c.fx * g.log_radius[i].exp() * inv_z).max(1e-4);
-                // Where o·exp(−d²/2s²) reaches 1/255: nothing beyond it is composited.
-                let extent = s * (2.0 * (opacity / ALPHA_MIN).ln()).sqrt();
-                if u + extent < -0.5 || v + extent < -0.5 || u - extent > w - 0.5 || v - extent > h - 0.5 {
-                    return None;
-                }
-                Some(Splat {
-                    u,
-                    v,
-                    s,
-                    inv_2s2: 0.5 / (s * s),
-                    ext: extent,
-                    depth: pc.z,
-                    opacity,
-                    color: g.colors[i],
-                    pc: [pc.x, pc.y, pc.z],
-                    id: i as u32,
-                })
+        raw.clear();
+        raw.par_extend((0..g.len()).into_par_iter().with_min_len(4096).map(|i| {
+            let m = g.means[i];
+            let pc = rot * Vector3::new(m[0], m[1], m[2]) + tr;
+            if pc.z < NEAR_M || !pc.z.is_finite() {
+                return None;
+            }
+            let opacity = sigmoid(g.opacity_logit[i]);
+            if opacity < ALPHA_MIN {
+                return None;
+            }
+            let inv_z = 1.0 / pc.z;
+            let u = c.fx * pc.x * inv_z + c.cx;
+            let v = c.fy * pc.y * inv_z + c.cy;
+            let s = (c.fx * g.log_radius[i].exp() * inv_z).max(1e-4);
+            // Where o·exp(−d²/2s²) reaches 1/255: nothing beyond it is composited.
+            let extent = s * (2.0 * (opacity / ALPHA_MIN).ln()).sqrt();
+            if u + extent < -0.5 || v + extent < -0.5 || u - extent > w - 0.5 || v - extent > h - 0.5 {
+                return None;
+            }
+            Some(Splat {
+                u,
+                v,
+                s,
+                inv_2s2: 0.5 / (s * s),
+                ext: extent,
+                depth: pc.z,
+                opacity,
+                color: g.colors[i],
+                pc: [pc.x, pc.y, pc.z],
+                id: i as u32,
             })
-            .collect()
+        }));
     }
 
     fn tile_range(&self, sp: &Splat) -> [u32; 4] {
@@ -563,24 +584,49 @@ impl Renderer {
 
     /// Renders colour, depth and silhouette of `g` seen from `t_camera_world`.
     pub fn render(&self, g: &Gaussians, t_camera_world: &Isometry3<f64>) -> RenderOutput {
+        let mut out = RenderOutput::default();
+        self.render_into(g, t_camera_world, &mut out);
+        out
+    }
+
+    /// [`Self::render`] into `out`, reusing its buffers (what the tracking and mapping loops do).
+    pub fn render_into(&self, g: &Gaussians, t_camera_world: &Isometry3<f64>, out: &mut RenderOutput) {
         let (w, h) = (self.camera.width, self.camera.height);
         let (tw, th) = self.tiles();
         let rot: Matrix3<f32> = t_camera_world.rotation.to_rotation_matrix().matrix().cast();
         let tr: Vector3<f32> = t_camera_world.translation.vector.cast();
-        let mut splats = self.project(g, &rot, &tr);
+        let RenderOutput { splats, lites, offsets, entries, scratch: sc, .. } = out;
+        self.project(g, &rot, &tr, &mut sc.raw);
 
         // Sort the splats themselves by depth (keys: positive f32 bits order as the values, then the index for a
         // stable order), then bin into tiles (counting sort) in that order: each tile's list comes out front to back
         // and reads the splats in increasing address order.
-        let mut keys: Vec<u64> =
-            splats.iter().enumerate().map(|(i, s)| ((s.depth.to_bits() as u64) << 32) | i as u64).collect();
-        keys.par_sort_unstable();
-        splats = keys.par_iter().with_min_len(4096).map(|&k| splats[(k & 0xffff_ffff) as usize]).collect();
+        sc.keys.clear();
+        sc.keys.par_extend(
+            sc.raw
+                .par_iter()
+                .enumerate()
+                .with_min_len(4096)
+                .filter_map(|(i, s)| s.as_ref().map(|s| ((s.depth.to_bits() as u64) << 32) | i as u64)),
+        );
+        sc.keys.par_sort_unstable();
+        let raw = &sc.raw;
+        splats.clear();
+        splats.par_extend(
+            sc.keys
+                .par_iter()
+                .with_min_len(4096)
+                .map(|&k| raw[(k & 0xffff_ffff) as usize].expect("keys index drawn splats")),
+        );
         // The tile loops' part of each splat, packed: the lists gather from this smaller array.
-        let lites: Vec<Lite> = splats.par_iter().with_min_len(4096).map(Lite::from).collect();
-        let mut counts = vec![0usize; tw * th + 1];
-        let ranges: Vec<[u32; 4]> = splats.par_iter().with_min_len(4096).map(|s| self.tile_range(s)).collect();
-        for &[x0, x1, y0, y1] in &ranges {
+        lites.clear();
+        lites.par_extend(splats.par_iter().with_min_len(4096).map(Lite::from));
+        sc.ranges.clear();
+        sc.ranges.par_extend(splats.par_iter().with_min_len(4096).map(|s| self.tile_range(s)));
+        offsets.clear();
+        offsets.resize(tw * th + 1, 0);
+        let counts = offsets;
+        for &[x0, x1, y0, y1] in &sc.ranges {
             let (x0, x1, y0, y1) = (x0 as usize, x1 as usize, y0 as usize, y1 as usize);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
@@ -591,10 +637,13 @@ impl Renderer {
         for k in 0..tw * th {
             counts[k + 1] += counts[k];
         }
-        let offsets = counts;
-        let mut fill = offsets.clone();
-        let mut entries = vec![0u32; offsets[tw * th]];
-        for (j, &[x0, x1, y0, y1]) in ranges.iter().enumerate() {
+        let offsets = &*counts;
+        sc.fill.clear();
+        sc.fill.extend_from_slice(offsets);
+        let fill = &mut sc.fill;
+        entries.clear();
+        entries.resize(offsets[tw * th], 0);
+        for (j, &[x0, x1, y0, y1]) in sc.ranges.iter().enumerate() {
             let (x0, x1, y0, y1) = (x0 as usize, x1 as usize, y0 as usize, y1 as usize);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
@@ -604,12 +653,15 @@ impl Renderer {
                 }
             }
         }
+        let (entries, lites) = (&*entries, &*lites);
 
-        let mut color = vec![0f32; w * h * 3];
-        let mut depth = vec![0f32; w * h];
-        let mut silhouette = vec![0f32; w * h];
-        let mut final_t = vec![1f32; w * h];
-        let mut n_walked = vec![0u32; w * h];
+        // Every pixel is written below.
+        out.color.resize(w * h * 3, 0.0);
+        out.depth.resize(w * h, 0.0);
+        out.silhouette.resize(w * h, 0.0);
+        out.final_t.resize(w * h, 1.0);
+        out.n_walked.resize(w * h, 0);
+        let RenderOutput { color, depth, silhouette, final_t, n_walked, .. } = out;
         let rows = TILE * w;
         color
             .par_chunks_mut(rows * 3)
@@ -644,20 +696,9 @@ impl Renderer {
                     }
                 }
             });
-        RenderOutput {
-            width: w,
-            height: h,
-            color,
-            depth,
-            silhouette,
-            final_t,
-            n_walked,
-            splats,
-            offsets,
-            entries,
-            lites,
-            rot,
-        }
+        out.width = w;
+        out.height = h;
+        out.rot = rot;
     }
 
     /// The gradients of a loss L with respect to every Gaussian parameter and the camera pose, given ∂L/∂C (RGB,
@@ -665,58 +706,86 @@ impl Renderer {
     pub fn backward(
         &self,
         g: &Gaussians,
-        out: &RenderOutput,
+        out: &mut RenderOutput,
         dl_color: &[f32],
         dl_depth: &[f32],
         dl_sil: &[f32],
     ) -> (GaussianGrads, PoseGrad) {
-        let sg = self.splat_grads::<true>(out, dl_color, dl_depth, dl_sil);
-        self.chain(g, out, &sg)
+        let mut grads = GaussianGrads::default();
+        let pose = self.backward_into(g, out, dl_color, dl_depth, dl_sil, &mut grads);
+        (grads, pose)
+    }
+
+    /// [`Self::backward`] into `grads` (resized to the map), reusing its buffers and `out`'s.
+    pub fn backward_into(
+        &self,
+        g: &Gaussians,
+        out: &mut RenderOutput,
+        dl_color: &[f32],
+        dl_depth: &[f32],
+        dl_sil: &[f32],
+        grads: &mut GaussianGrads,
+    ) -> PoseGrad {
+        self.splat_grads::<true>(out, dl_color, dl_depth, dl_sil);
+        self.chain(g, out, grads)
     }
 
     /// The gradient with respect to the camera pose alone (tracking): the same as [`Self::backward`]'s second half,
     /// without the per-Gaussian colour and opacity terms.
-    pub fn backward_pose(&self, out: &RenderOutput, dl_color: &[f32], dl_depth: &[f32], dl_sil: &[f32]) -> PoseGrad {
-        let sg = self.splat_grads::<false>(out, dl_color, dl_depth, dl_sil);
+    pub fn backward_pose(
+        &self,
+        out: &mut RenderOutput,
+        dl_color: &[f32],
+        dl_depth: &[f32],
+        dl_sil: &[f32],
+    ) -> PoseGrad {
+        self.splat_grads::<false>(out, dl_color, dl_depth, dl_sil);
         let c = &self.camera;
         out.splats
             .par_iter()
-            .zip(sg.par_iter())
+            .zip(out.scratch.splat_grads.par_iter())
             .with_min_len(4096)
             .map(|(sp, e)| pose_of(&splat_chain(c, sp, e).0, &sp.pc))
             .reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]))
     }
 
-    /// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every splat of `out` (colour and opacity left 0 without `FULL`).
+    /// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every splat of `out` into its `scratch.splat_grads` (colour and
+    /// opacity left 0 without `FULL`).
     fn splat_grads<const FULL: bool>(
         &self,
-        out: &RenderOutput,
+        out: &mut RenderOutput,
         dl_color: &[f32],
         dl_depth: &[f32],
         dl_sil: &[f32],
-    ) -> Vec<[f32; 8]> {
+    ) {
         let sil = dl_sil.iter().any(|&v| v != 0.0);
         let (w, h) = (out.width, out.height);
         let (tw, th) = self.tiles();
-        // Per-entry gradients: [du, dv, ds, d_opacity, dr, dg, db, d_depth].
-        let mut eg = vec![[0f32; 8]; out.entries.len()];
+        let RenderOutput { entries, offsets, lites, n_walked, final_t, splats, scratch, .. } = out;
+        let (entries, offsets, lites, n_walked, final_t) = (&*entries, &*offsets, &*lites, &*n_walked, &*final_t);
+        // Per-entry gradients: [du, dv, ds, d_opacity, dr, dg, db, d_depth]. Every entry is written below (the
+        // tile kernel zeroes what it does not reach), so the reused buffer needs no clearing.
+        let eg = &mut scratch.entry_grads;
+        eg.resize(entries.len(), [0.0; 8]);
+        eg.truncate(entries.len());
         {
-            let mut rest: &mut [[f32; 8]] = &mut eg;
+            let mut rest: &mut [[f32; 8]] = eg;
             let mut rows = Vec::with_capacity(th);
             for ty in 0..th {
-                let len = out.offsets[(ty + 1) * tw] - out.offsets[ty * tw];
+                let len = offsets[(ty + 1) * tw] - offsets[ty * tw];
                 let (a, b) = rest.split_at_mut(len);
                 rows.push(a);
                 rest = b;
             }
             rows.into_par_iter().enumerate().for_each(|(ty, row)| {
-                let base = out.offsets[ty * tw];
+                let base = offsets[ty * tw];
                 let mut local: Vec<Lite> = Vec::new();
                 let mut b = TileBack::new();
                 let rows_in = (h - ty * TILE).min(TILE);
                 for tx in 0..tw {
                     let k = ty * tw + tx;
-                    let (lo, hi) = (out.offsets[k], out.offsets[k + 1]);
+                    let (lo, hi) = (offsets[k], offsets[k + 1]);
+                    let ent = &mut row[lo - base..hi - base];
                     let cols_in = (w - tx * TILE).min(TILE);
                     b.t.fill(1.0);
                     b.walked.fill(0.0);
@@ -729,12 +798,12 @@ impl Renderer {
                             let i = (ty * TILE + ly) * w + tx * TILE + lx;
                             let gp =
                                 [dl_color[3 * i], dl_color[3 * i + 1], dl_color[3 * i + 2], dl_depth[i], dl_sil[i]];
-                            if out.n_walked[i] == 0 || gp == [0.0; 5] {
+                            if n_walked[i] == 0 || gp == [0.0; 5] {
                                 continue;
                             }
                             let bi = ly * STRIDE + lx;
-                            b.walked[bi] = out.n_walked[i] as f32;
-                            b.t[bi] = out.final_t[i];
+                            b.walked[bi] = n_walked[i] as f32;
+                            b.t[bi] = final_t[i];
                             for c in 0..5 {
                                 b.gch[c][bi] = gp[c];
                             }
@@ -742,58 +811,68 @@ impl Renderer {
                         }
                     }
                     if !any {
+                        ent.fill([0.0; 8]);
                         continue;
                     }
                     local.clear();
-                    local.extend(out.entries[lo..hi].iter().map(|&j| out.lites[j as usize]));
-                    let ent = &mut row[lo - base..hi - base];
+                    local.extend(entries[lo..hi].iter().map(|&j| lites[j as usize]));
                     backward_tile::<FULL>(&local, ent, (tx * TILE) as f32, (ty * TILE) as f32, &mut b, sil);
                 }
             });
         }
 
         // Sum entries per splat.
-        let mut sg = vec![[0f32; 8]; out.splats.len()];
-        for (e, &j) in eg.iter().zip(&out.entries) {
+        let sg = &mut scratch.splat_grads;
+        sg.clear();
+        sg.resize(splats.len(), [0.0; 8]);
+        for (e, &j) in eg.iter().zip(entries) {
             let s = &mut sg[j as usize];
             for c in 0..8 {
                 s[c] += e[c];
             }
         }
-        sg
     }
 
-    /// Chains the per-splat gradients `sg` through the projection to every Gaussian parameter and the pose.
-    fn chain(&self, g: &Gaussians, out: &RenderOutput, sg: &[[f32; 8]]) -> (GaussianGrads, PoseGrad) {
+    /// Chains the per-splat gradients (`out.scratch.splat_grads`) through the projection to every Gaussian
+    /// parameter (into `grads`) and the pose.
+    fn chain(&self, g: &Gaussians, out: &mut RenderOutput, grads: &mut GaussianGrads) -> PoseGrad {
         let c = &self.camera;
         let rt = out.rot.transpose();
-        #[allow(clippy::type_complexity)]
-        let per: Vec<([f32; 3], f32, f32, [f32; 3], [f64; 6])> = out
-            .splats
-            .par_iter()
-            .zip(sg.par_iter())
+        let RenderOutput { splats, scratch: sc, .. } = out;
+        sc.chained.resize(splats.len(), Default::default());
+        sc.chained.truncate(splats.len());
+        let pose = sc
+            .chained
+            .par_iter_mut()
+            .zip(splats.par_iter())
+            .zip(sc.splat_grads.par_iter())
             .with_min_len(1024)
-            .map(|(sp, e)| {
+            .map(|((slot, sp), e)| {
                 let (gpc, g_logr) = splat_chain(c, sp, e);
                 let gm = rt * gpc;
                 let g_logit = e[3] * sp.opacity * (1.0 - sp.opacity);
-                ([gm.x, gm.y, gm.z], g_logr, g_logit, [e[4], e[5], e[6]], pose_of(&gpc, &sp.pc))
+                *slot = ([gm.x, gm.y, gm.z], g_logr, g_logit, [e[4], e[5], e[6]]);
+                pose_of(&gpc, &sp.pc)
             })
-            .collect();
+            .reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]));
         // Each Gaussian gathers from its splat (if it has one), in parallel.
-        let mut inv = vec![u32::MAX; g.len()];
-        for (k, sp) in out.splats.iter().enumerate() {
-            inv[sp.id as usize] = k as u32;
+        sc.inv.clear();
+        sc.inv.resize(g.len(), u32::MAX);
+        for (k, sp) in splats.iter().enumerate() {
+            sc.inv[sp.id as usize] = k as u32;
         }
+        let (inv, per) = (&sc.inv, &sc.chained);
         let pick = |i: usize| per.get(inv[i] as usize);
-        let grads = GaussianGrads {
-            means: (0..g.len()).into_par_iter().map(|i| pick(i).map_or([0.0; 3], |p| p.0)).collect(),
-            log_radius: (0..g.len()).into_par_iter().map(|i| pick(i).map_or(0.0, |p| p.1)).collect(),
-            opacity_logit: (0..g.len()).into_par_iter().map(|i| pick(i).map_or(0.0, |p| p.2)).collect(),
-            colors: (0..g.len()).into_par_iter().map(|i| pick(i).map_or([0.0; 3], |p| p.3)).collect(),
-        };
-        let pose = per.par_iter().map(|p| p.4).reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]));
-        (grads, pose)
+        let n = g.len();
+        grads.means.resize(n, [0.0; 3]);
+        grads.log_radius.resize(n, 0.0);
+        grads.opacity_logit.resize(n, 0.0);
+        grads.colors.resize(n, [0.0; 3]);
+        grads.means.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or([0.0; 3], |p| p.0));
+        grads.log_radius.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or(0.0, |p| p.1));
+        grads.opacity_logit.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or(0.0, |p| p.2));
+        grads.colors.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or([0.0; 3], |p| p.3));
+        pose
     }
 }
 
@@ -868,7 +947,8 @@ mod tests {
         };
         let out = r.render(&g, &pose);
         assert!(out.visible() > 30, "{} visible", out.visible());
-        let (grads, gpose) = r.backward(&g, &out, &wc, &wd, &ws);
+        let mut out = out;
+        let (grads, gpose) = r.backward(&g, &mut out, &wc, &wd, &ws);
         let analytic = grads.flat();
         let x0 = g.flat_params();
         let h = 1e-3f32;
@@ -903,15 +983,42 @@ mod tests {
         }
         eprintln!("worst relative error {worst:.2e}");
         // The pose-only pass gives the same pose gradient.
-        let gp2 = r.backward_pose(&out, &wc, &wd, &ws);
+        let gp2 = r.backward_pose(&mut out, &wc, &wd, &ws);
         for k in 0..6 {
             assert!((gp2[k] - gpose[k]).abs() <= 1e-6 * (1.0 + gpose[k].abs()), "pose {k}: {} vs {}", gp2[k], gpose[k]);
         }
         let zero = vec![0f32; n];
-        let (_, gp_nosil) = r.backward(&g, &out, &wc, &wd, &zero);
-        let gp3 = r.backward_pose(&out, &wc, &wd, &zero);
+        let (_, gp_nosil) = r.backward(&g, &mut out, &wc, &wd, &zero);
+        let gp3 = r.backward_pose(&mut out, &wc, &wd, &zero);
         for k in 0..6 {
             assert!((gp3[k] - gp_nosil[k]).abs() <= 1e-6 * (1.0 + gp_nosil[k].abs()), "pose {k} without silhouette");
+        }
+    }
+
+    /// Rendering and differentiating into buffers left by another view and a bigger map gives exactly what fresh
+    /// buffers give.
+    #[test]
+    fn reused_buffers_give_the_same_results() {
+        let r = Renderer::new(cam());
+        let (big, g) = (scene(5, 120), scene(3, 40));
+        let pose = Isometry3::from_parts(Translation3::new(0.05, -0.02, 0.1), UnitQuaternion::identity());
+        let n = 40 * 30;
+        let wc: Vec<f32> = (0..3 * n).map(|i| ((i % 7) as f32 - 3.0) * 0.1).collect();
+        let wd: Vec<f32> = (0..n).map(|i| ((i % 5) as f32 - 2.0) * 0.1).collect();
+        let ws = vec![0.05f32; n];
+        let mut fresh = r.render(&g, &pose);
+        let (grads, gpose) = r.backward(&g, &mut fresh, &wc, &wd, &ws);
+        let mut reused = r.render(&big, &Isometry3::identity());
+        let mut gr = GaussianGrads::default();
+        r.backward_into(&big, &mut reused, &wc, &wd, &ws, &mut gr);
+        r.render_into(&g, &pose, &mut reused);
+        assert_eq!((reused.color.clone(), reused.depth.clone()), (fresh.color.clone(), fresh.depth.clone()));
+        assert_eq!(reused.silhouette, fresh.silhouette);
+        let gp = r.backward_into(&g, &mut reused, &wc, &wd, &ws, &mut gr);
+        assert_eq!(gr, grads);
+        // The pose sums run in rayon's reduction tree, whose shape may differ between runs.
+        for k in 0..6 {
+            assert!((gp[k] - gpose[k]).abs() <= 1e-9 * (1.0 + gpose[k].abs()), "pose {k}: {} vs {}", gp[k], gpose[k]);
         }
     }
 

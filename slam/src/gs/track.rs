@@ -67,8 +67,9 @@ pub fn track(
     let (mut best, mut best_loss, mut first_loss, mut masked) = (t_cw, f64::INFINITY, f64::NAN, 0);
     let (mut m, mut v) = ([0f64; 6], [0f64; 6]);
     let lr = [tc.lr_translation, tc.lr_translation, tc.lr_translation, tc.lr_rotation, tc.lr_rotation, tc.lr_rotation];
+    let mut out = RenderOutput::default();
     for it in 0..=iterations {
-        let out = renderer.render(g, &t_cw);
+        renderer.render_into(g, &t_cw, &mut out);
         let (loss, n_mask) = tracking_loss(&out, frame, cfg, tc, &mut dl_c, &mut dl_d);
         if it == 0 {
             first_loss = loss;
@@ -84,7 +85,7 @@ pub fn track(
         if it == iterations {
             break;
         }
-        let gp = renderer.backward_pose(&out, &dl_c, &dl_d, &zero_s);
+        let gp = renderer.backward_pose(&mut out, &dl_c, &dl_d, &zero_s);
         let k = (it + 1) as i32;
         let mut step = [0f64; 6];
         for j in 0..6 {
