@@ -79,6 +79,8 @@ fn map_writes_ply_heldout_pngs_and_json() {
     // The final refinement over the keyframes ran (config/gs.toml's default `map.final_iterations`).
     assert!(j["final_refine_iterations"].as_u64().is_some_and(|n| n > 0), "{j}");
     assert!(j["ms_final_refine"].as_f64().is_some_and(|v| v > 0.0), "{j}");
+    // config/gs.toml's `densify_stride = 0` picks the stride by resolution: 1 below 640 wide.
+    assert_eq!(j["densify_stride"], 1, "{j}");
 
     let pngs: Vec<_> = std::fs::read_dir(out.join("heldout")).expect("heldout dir").flatten().collect();
     assert_eq!(pngs.len(), 2);

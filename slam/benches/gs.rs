@@ -2,7 +2,9 @@
 //! iterations over the frame and its keyframes, prune), at 320×240 and 640×480. The frames are synthesised here
 //! (slam must not depend on the simulator): a camera 3 m in front of a textured wall over a textured floor, moving
 //! 1.5 cm a frame; `D_real` is the exact depth with 60 % of the pixels dropped (LiDAR-like density). The map is
-//! built from six frames first, then one more frame is tracked and mapped per sample. Run on 2 cores as CI has:
+//! built from six frames first, then one more frame is tracked and mapped per sample. The default configuration
+//! seeds by resolution (`map.densify_stride = 0`: a Gaussian per pixel at 320×240, per 2×2 pixels at 640×480).
+//! Run on 2 cores as CI has:
 //! `RAYON_NUM_THREADS=2 cargo bench -p slam --bench gs`; `GS_BENCH_SIZES=320` (or `640`) runs one size only.
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};

@@ -440,6 +440,7 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
         "ms_odometry_per_frame": ms_odo,
         "ms_tracking_per_frame": ms_track,
         "ms_mapping_per_frame": ms_map,
+        "densify_stride": cfg.map.stride_for(camera.width),
         "final_refine_iterations": cfg.map.final_iterations,
         "ms_final_refine": ms_final_refine,
         "table4_s_per_frame": {

@@ -202,7 +202,7 @@ impl Mapper {
         };
         let filled = fill_all(&fill_holes(&frame.depth, w, h, 3), w, h);
         let t_wc: Isometry3<f32> = t_camera_world.inverse().cast();
-        let stride = mc.densify_stride;
+        let stride = mc.stride_for(w);
         let f = cam.focal();
         let mut added = 0;
         for v in (stride / 2..h).step_by(stride) {
