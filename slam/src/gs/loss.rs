@@ -13,6 +13,18 @@ use rayon::prelude::*;
 
 use crate::eval::image::gaussian_window;
 
+/// Σ x² in eight partial sums (a single running sum does not vectorise).
+fn sum_sq(x: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += v * v;
+        }
+    }
+    chunks.remainder().iter().map(|v| v * v).sum::<f32>() + acc.iter().sum::<f32>()
+}
+
 /// Adds `weight · Σ ‖∇r − ∇t‖² / n_pixels` over the `channels` interleaved channels of `render` against `target`
 /// and its gradient to `grad`. A pixel counts where `target` is finite and `mask` (if any) is true at both ends.
 #[allow(clippy::too_many_arguments)]
@@ -30,53 +42,65 @@ pub fn gradient_loss(
         return 0.0;
     }
     let norm = weight / (w * h) as f32;
-    let ok = |i: usize| mask.is_none_or(|m| m[i]);
     let ch = channels;
+    let rl = w * ch;
+    // Which values count: the target is finite and the mask (if any) allows the pixel.
+    let valid = |v: usize, out: &mut [bool]| {
+        for (k, o) in out.iter_mut().enumerate() {
+            let i = v * rl + k;
+            *o = target[i].is_finite() && mask.is_none_or(|m| m[i / ch]);
+        }
+    };
     // The residual of each difference to the right (ex) and down (ey), 0 where it does not count; rows in parallel,
-    // then each pixel gathers its share of the gradient from the differences it takes part in.
+    // then each pixel gathers its share of the gradient from the differences it takes part in. The inner loops run
+    // over a row's values as selects, so they vectorise.
     let (mut ex, mut ey) = (vec![0f32; w * h * ch], vec![0f32; w * h * ch]);
     let loss: f64 = ex
-        .par_chunks_mut(w * ch)
-        .zip(ey.par_chunks_mut(w * ch))
+        .par_chunks_mut(rl)
+        .zip(ey.par_chunks_mut(rl))
         .enumerate()
-        .map(|(v, (rx, ry))| {
-            let mut loss = 0f64;
-            for u in 0..w {
-                let i = v * w + u;
-                if !ok(i) {
-                    continue;
+        .map_init(
+            || (vec![false; rl], vec![false; rl]),
+            |(va, vb), (v, (rx, ry))| {
+                valid(v, va);
+                let (r0, t0) = (&render[v * rl..(v + 1) * rl], &target[v * rl..(v + 1) * rl]);
+                // To the right: value k against k + ch in the same row.
+                for k in 0..rl - ch {
+                    let ok = va[k] & va[k + ch];
+                    let e = (r0[k + ch] - r0[k]) - (t0[k + ch] - t0[k]);
+                    let e = if ok { e } else { 0.0 };
+                    rx[k] = e;
                 }
-                for (go, j, out) in [(u + 1 < w, i + 1, &mut *rx), (v + 1 < h, i + w, &mut *ry)] {
-                    if !go || !ok(j) {
-                        continue;
+                rx[rl - ch..].fill(0.0);
+                if v + 1 < h {
+                    valid(v + 1, vb);
+                    let (r1, t1) = (&render[(v + 1) * rl..(v + 2) * rl], &target[(v + 1) * rl..(v + 2) * rl]);
+                    for k in 0..rl {
+                        let ok = va[k] & vb[k];
+                        let e = (r1[k] - r0[k]) - (t1[k] - t0[k]);
+                        let e = if ok { e } else { 0.0 };
+                        ry[k] = e;
                     }
-                    for c in 0..ch {
-                        let (a, b) = (i * ch + c, j * ch + c);
-                        if !(target[a].is_finite() && target[b].is_finite()) {
-                            continue;
-                        }
-                        let e = (render[b] - render[a]) - (target[b] - target[a]);
-                        loss += (norm * e * e) as f64;
-                        out[u * ch + c] = e;
-                    }
+                } else {
+                    ry.fill(0.0);
                 }
-            }
-            loss
-        })
+                (norm * (sum_sq(rx) + sum_sq(ry))) as f64
+            },
+        )
         .sum();
     let k2 = 2.0 * norm;
-    grad.par_chunks_mut(w * ch).enumerate().for_each(|(v, row)| {
-        for u in 0..w {
-            for c in 0..ch {
-                let k = (v * w + u) * ch + c;
-                let mut g = -ex[k] - ey[k];
-                if u > 0 {
-                    g += ex[k - ch];
-                }
-                if v > 0 {
-                    g += ey[k - w * ch];
-                }
-                row[u * ch + c] += k2 * g;
+    grad.par_chunks_mut(rl).enumerate().for_each(|(v, row)| {
+        let (x, y) = (&ex[v * rl..(v + 1) * rl], &ey[v * rl..(v + 1) * rl]);
+        for k in 0..rl {
+            row[k] -= k2 * (x[k] + y[k]);
+        }
+        for k in ch..rl {
+            row[k] += k2 * x[k - ch];
+        }
+        if v > 0 {
+            let up = &ey[(v - 1) * rl..v * rl];
+            for k in 0..rl {
+                row[k] += k2 * up[k];
             }
         }
     });
@@ -258,6 +282,11 @@ mod tests {
         t[5] = f32::NAN;
         let mask: Vec<bool> = (0..w * h).map(|i| i % 5 != 0).collect();
         fd_check(&|x, g| gradient_loss(x, &t, w, h, 3, Some(&mask), 2.0, g), &x);
+        // One channel with holes, as D_real: unmasked (mapping) and masked (tracking).
+        let depth: Vec<f32> = x[..w * h].to_vec();
+        let d_real: Vec<f32> = (0..w * h).map(|i| if i % 3 == 1 { f32::NAN } else { clean[i] + 1.0 }).collect();
+        fd_check(&|x, g| gradient_loss(x, &d_real, w, h, 1, None, 1.5, g), &depth);
+        fd_check(&|x, g| gradient_loss(x, &d_real, w, h, 1, Some(&mask), 1.5, g), &depth);
         let td: Vec<f32> = t.iter().map(|v| v + 1.0).collect();
         fd_check(&|x, g| l1_loss(x, &td, 3, Some(&mask), 1.5, g), &x);
         fd_check(&|x, g| ssim_loss(x, &clean, w, h, 3, 0.5, g).0, &x);
