@@ -45,62 +45,53 @@ pub fn gradient_loss(
     let ch = channels;
     let rl = w * ch;
     // Which values count: the target is finite and the mask (if any) allows the pixel.
-    let valid = |v: usize, out: &mut [bool]| {
-        for (k, o) in out.iter_mut().enumerate() {
-            let i = v * rl + k;
-            *o = target[i].is_finite() && mask.is_none_or(|m| m[i / ch]);
-        }
-    };
+    let valid: Vec<bool> = (0..w * h * ch)
+        .into_par_iter()
+        .with_min_len(4096)
+        .map(|i| target[i].is_finite() && mask.is_none_or(|m| m[i / ch]))
+        .collect();
     // The residual of each difference to the right (ex) and down (ey), 0 where it does not count; rows in parallel,
     // then each pixel gathers its share of the gradient from the differences it takes part in. The inner loops run
     // over a row's values as selects, so they vectorise.
     let (mut ex, mut ey) = (vec![0f32; w * h * ch], vec![0f32; w * h * ch]);
+    let row = |v: usize| v * rl..(v + 1) * rl;
     let loss: f64 = ex
         .par_chunks_mut(rl)
         .zip(ey.par_chunks_mut(rl))
         .enumerate()
-        .map_init(
-            || (vec![false; rl], vec![false; rl]),
-            |(va, vb), (v, (rx, ry))| {
-                valid(v, va);
-                let (r0, t0) = (&render[v * rl..(v + 1) * rl], &target[v * rl..(v + 1) * rl]);
-                // To the right: value k against k + ch in the same row.
-                for k in 0..rl - ch {
-                    let ok = va[k] & va[k + ch];
-                    let e = (r0[k + ch] - r0[k]) - (t0[k + ch] - t0[k]);
-                    let e = if ok { e } else { 0.0 };
-                    rx[k] = e;
+        .map(|(v, (rx, ry))| {
+            let (r0, t0, va) = (&render[row(v)], &target[row(v)], &valid[row(v)]);
+            // To the right: value k against k + ch in the same row.
+            for k in 0..rl - ch {
+                let e = (r0[k + ch] - r0[k]) - (t0[k + ch] - t0[k]);
+                rx[k] = if va[k] & va[k + ch] { e } else { 0.0 };
+            }
+            rx[rl - ch..].fill(0.0);
+            if v + 1 < h {
+                let (r1, t1, vb) = (&render[row(v + 1)], &target[row(v + 1)], &valid[row(v + 1)]);
+                for k in 0..rl {
+                    let e = (r1[k] - r0[k]) - (t1[k] - t0[k]);
+                    ry[k] = if va[k] & vb[k] { e } else { 0.0 };
                 }
-                rx[rl - ch..].fill(0.0);
-                if v + 1 < h {
-                    valid(v + 1, vb);
-                    let (r1, t1) = (&render[(v + 1) * rl..(v + 2) * rl], &target[(v + 1) * rl..(v + 2) * rl]);
-                    for k in 0..rl {
-                        let ok = va[k] & vb[k];
-                        let e = (r1[k] - r0[k]) - (t1[k] - t0[k]);
-                        let e = if ok { e } else { 0.0 };
-                        ry[k] = e;
-                    }
-                } else {
-                    ry.fill(0.0);
-                }
-                (norm * (sum_sq(rx) + sum_sq(ry))) as f64
-            },
-        )
+            } else {
+                ry.fill(0.0);
+            }
+            (norm * (sum_sq(rx) + sum_sq(ry))) as f64
+        })
         .sum();
     let k2 = 2.0 * norm;
-    grad.par_chunks_mut(rl).enumerate().for_each(|(v, row)| {
-        let (x, y) = (&ex[v * rl..(v + 1) * rl], &ey[v * rl..(v + 1) * rl]);
+    grad.par_chunks_mut(rl).enumerate().for_each(|(v, gr)| {
+        let (x, y) = (&ex[row(v)], &ey[row(v)]);
         for k in 0..rl {
-            row[k] -= k2 * (x[k] + y[k]);
+            gr[k] -= k2 * (x[k] + y[k]);
         }
         for k in ch..rl {
-            row[k] += k2 * x[k - ch];
+            gr[k] += k2 * x[k - ch];
         }
         if v > 0 {
-            let up = &ey[(v - 1) * rl..v * rl];
+            let up = &ey[row(v - 1)];
             for k in 0..rl {
-                row[k] += k2 * up[k];
+                gr[k] += k2 * up[k];
             }
         }
     });

@@ -105,15 +105,6 @@ pub struct GaussianGrads {
 }
 
 impl GaussianGrads {
-    pub fn zeros(n: usize) -> GaussianGrads {
-        GaussianGrads {
-            means: vec![[0.0; 3]; n],
-            log_radius: vec![0.0; n],
-            opacity_logit: vec![0.0; n],
-            colors: vec![[0.0; 3]; n],
-        }
-    }
-
     pub fn flat(&self) -> Vec<f32> {
         let mut v = Vec::with_capacity(self.means.len() * 8);
         v.extend(self.means.iter().flatten());

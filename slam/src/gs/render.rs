@@ -628,19 +628,18 @@ impl Renderer {
         sc.ranges.par_extend(splats.par_iter().with_min_len(4096).map(|s| self.tile_range(s)));
         offsets.clear();
         offsets.resize(tw * th + 1, 0);
-        let counts = offsets;
         for &[x0, x1, y0, y1] in &sc.ranges {
             let (x0, x1, y0, y1) = (x0 as usize, x1 as usize, y0 as usize, y1 as usize);
             for ty in y0..=y1 {
                 for tx in x0..=x1 {
-                    counts[ty * tw + tx + 1] += 1;
+                    offsets[ty * tw + tx + 1] += 1;
                 }
             }
         }
         for k in 0..tw * th {
-            counts[k + 1] += counts[k];
+            offsets[k + 1] += offsets[k];
         }
-        let offsets = &*counts;
+        let offsets = &*offsets;
         sc.fill.clear();
         sc.fill.extend_from_slice(offsets);
         let fill = &mut sc.fill;
@@ -770,7 +769,6 @@ impl Renderer {
         // tile kernel zeroes what it does not reach), so the reused buffer needs no clearing.
         let eg = &mut scratch.entry_grads;
         eg.resize(entries.len(), [0.0; 8]);
-        eg.truncate(entries.len());
         {
             let mut rest: &mut [[f32; 8]] = eg;
             let mut rows = Vec::with_capacity(th);
@@ -843,7 +841,6 @@ impl Renderer {
         let rt = out.rot.transpose();
         let RenderOutput { splats, scratch: sc, .. } = out;
         sc.chained.resize(splats.len(), Default::default());
-        sc.chained.truncate(splats.len());
         let pose = sc
             .chained
             .par_iter_mut()
@@ -948,9 +945,8 @@ mod tests {
             }
             l
         };
-        let out = r.render(&g, &pose);
+        let mut out = r.render(&g, &pose);
         assert!(out.visible() > 30, "{} visible", out.visible());
-        let mut out = out;
         let (grads, gpose) = r.backward(&g, &mut out, &wc, &wd, &ws);
         let analytic = grads.flat();
         let x0 = g.flat_params();
@@ -1015,7 +1011,8 @@ mod tests {
         let mut gr = GaussianGrads::default();
         r.backward_into(&big, &mut reused, &wc, &wd, &ws, &mut gr);
         r.render_into(&g, &pose, &mut reused);
-        assert_eq!((reused.color.clone(), reused.depth.clone()), (fresh.color.clone(), fresh.depth.clone()));
+        assert_eq!(reused.color, fresh.color);
+        assert_eq!(reused.depth, fresh.depth);
         assert_eq!(reused.silhouette, fresh.silhouette);
         let gp = r.backward_into(&g, &mut reused, &wc, &wd, &ws, &mut gr);
         assert_eq!(gr, grads);
