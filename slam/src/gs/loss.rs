@@ -11,6 +11,7 @@
 
 use rayon::prelude::*;
 
+use super::render::has_avx2;
 use crate::eval::image::gaussian_window;
 
 /// Σ x² in eight partial sums (a single running sum does not vectorise).
@@ -132,35 +133,208 @@ pub fn l1_loss(
         .sum()
 }
 
-/// Separable filtering with `k` and zero padding. Each pass is written as one multiply-add over a whole row per tap,
-/// which vectorises (a per-pixel loop with clamped bounds does not).
-fn filter_zero(img: &[f32], w: usize, h: usize, k: &[f32]) -> Vec<f32> {
+/// `a·b + c`, fused where the caller runs with FMA (a plain `mul_add` would be a library call without it).
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
+/// One row of the horizontal pass: `row = Σ_j k_j · pad[j..j + w]` (`pad`: the row with `k.len() / 2` zeros each
+/// side). Written as one multiply-add over the row per tap, which vectorises.
+#[inline(always)]
+fn hpass_body<const FMA: bool>(pad: &[f32], k: &[f32], row: &mut [f32]) {
+    let w = row.len();
+    row.fill(0.0);
+    for (j, &kj) in k.iter().enumerate() {
+        for (o, s) in row.iter_mut().zip(&pad[j..j + w]) {
+            *o = madd::<FMA>(kj, *s, *o);
+        }
+    }
+}
+
+/// One row `v` of the vertical pass over the horizontally filtered `tmp` (zero rows outside the image).
+#[inline(always)]
+fn vpass_body<const FMA: bool>(tmp: &[f32], h: usize, k: &[f32], v: usize, row: &mut [f32]) {
+    let (w, r) = (row.len(), k.len() / 2);
+    row.fill(0.0);
+    for y in v.saturating_sub(r)..=(v + r).min(h - 1) {
+        let kv = k[y + r - v];
+        for (o, s) in row.iter_mut().zip(&tmp[y * w..(y + 1) * w]) {
+            *o = madd::<FMA>(kv, *s, *o);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn hpass_avx2(pad: &[f32], k: &[f32], row: &mut [f32]) {
+    hpass_body::<true>(pad, k, row)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn vpass_avx2(tmp: &[f32], h: usize, k: &[f32], v: usize, row: &mut [f32]) {
+    vpass_body::<true>(tmp, h, k, v, row)
+}
+
+fn hpass(pad: &[f32], k: &[f32], row: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
+        return unsafe { hpass_avx2(pad, k, row) };
+    }
+    hpass_body::<false>(pad, k, row)
+}
+
+fn vpass(tmp: &[f32], h: usize, k: &[f32], v: usize, row: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: as above.
+        return unsafe { vpass_avx2(tmp, h, k, v, row) };
+    }
+    vpass_body::<false>(tmp, h, k, v, row)
+}
+
+/// Separable filtering of the `w`-wide image `img` with `k` and zero padding.
+fn filter_zero(img: &[f32], w: usize, k: &[f32]) -> Vec<f32> {
+    let h = img.len() / w;
     let r = k.len() / 2;
     let mut tmp = vec![0f32; w * h];
-    tmp.par_chunks_mut(w).enumerate().for_each_init(
+    tmp.par_chunks_mut(w).enumerate().with_min_len(8).for_each_init(
         || vec![0f32; w + 2 * r],
         |pad, (v, row)| {
             pad[r..r + w].copy_from_slice(&img[v * w..(v + 1) * w]);
-            for (j, &kj) in k.iter().enumerate() {
-                for (o, s) in row.iter_mut().zip(&pad[j..j + w]) {
-                    *o += kj * s;
-                }
-            }
+            hpass(pad, k, row);
         },
     );
     let mut out = vec![0f32; w * h];
-    out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
-        let lo = v.saturating_sub(r);
-        let hi = (v + r).min(h - 1);
-        for y in lo..=hi {
-            let kv = k[y + r - v];
-            let src = &tmp[y * w..(y + 1) * w];
-            for (o, s) in row.iter_mut().zip(src) {
-                *o += kv * s;
-            }
-        }
-    });
+    out.par_chunks_mut(w).enumerate().with_min_len(8).for_each(|(v, row)| vpass(&tmp, h, k, v, row));
     out
+}
+
+/// The SSIM map of one row and its partial derivatives with respect to μx, E[x²] and E[xy] (μx, E[x²], E[xy]
+/// independent, without dividing by A1, A2); returns the row's SSIM sum. Branch-free, so it vectorises.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn ssim_row_body(
+    mx: &[f32],
+    my: &[f32],
+    sxx: &[f32],
+    syy: &[f32],
+    sxy: &[f32],
+    dm: &mut [f32],
+    dxx: &mut [f32],
+    dxy: &mut [f32],
+) -> f64 {
+    // (An inlined function rather than a closure: a closure would not take on the caller's target features.)
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn px(
+        u: usize,
+        mx: &[f32],
+        my: &[f32],
+        sxx: &[f32],
+        syy: &[f32],
+        sxy: &[f32],
+        dm: &mut [f32],
+        dxx: &mut [f32],
+        dxy: &mut [f32],
+    ) -> f32 {
+        let (c1, c2) = (SSIM_C1, SSIM_C2);
+        let (ux, uy) = (mx[u], my[u]);
+        let a1 = 2.0 * ux * uy + c1;
+        let a2 = 2.0 * (sxy[u] - ux * uy) + c2;
+        let b1 = ux * ux + uy * uy + c1;
+        let b2 = (sxx[u] - ux * ux) + (syy[u] - uy * uy) + c2;
+        let bb = b1 * b2;
+        let s = a1 * a2 / bb;
+        dm[u] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
+        dxx[u] = -s / b2;
+        dxy[u] = 2.0 * a1 / bb;
+        s
+    }
+    // Eight partial sums (one running sum would not vectorise). The slices cut to one length, so that the bounds
+    // checks go.
+    let n = dm.len();
+    let (mx, my, sxx, syy, sxy, dxx, dxy) =
+        (&mx[..n], &my[..n], &sxx[..n], &syy[..n], &sxy[..n], &mut dxx[..n], &mut dxy[..n]);
+    let mut acc = [0f32; 8];
+    for base in (0..n - n % 8).step_by(8) {
+        for (l, a) in acc.iter_mut().enumerate() {
+            *a += px(base + l, mx, my, sxx, syy, sxy, dm, dxx, dxy);
+        }
+    }
+    let tail: f32 = (n - n % 8..n).map(|u| px(u, mx, my, sxx, syy, sxy, dm, dxx, dxy)).sum();
+    acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+fn ssim_row_avx2(
+    mx: &[f32],
+    my: &[f32],
+    sxx: &[f32],
+    syy: &[f32],
+    sxy: &[f32],
+    dm: &mut [f32],
+    dxx: &mut [f32],
+    dxy: &mut [f32],
+) -> f64 {
+    ssim_row_body(mx, my, sxx, syy, sxy, dm, dxx, dxy)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn ssim_row(
+    mx: &[f32],
+    my: &[f32],
+    sxx: &[f32],
+    syy: &[f32],
+    sxy: &[f32],
+    dm: &mut [f32],
+    dxx: &mut [f32],
+    dxy: &mut [f32],
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: as above.
+        return unsafe { ssim_row_avx2(mx, my, sxx, syy, sxy, dm, dxx, dxy) };
+    }
+    ssim_row_body(mx, my, sxx, syy, sxy, dm, dxx, dxy)
+}
+
+const SSIM_C1: f32 = 1e-4;
+const SSIM_C2: f32 = 9e-4;
+
+/// The target side of the training SSIM, which does not change while a view is optimised: per channel its plane,
+/// local mean μy and E[y²]. Made once per view and map update, it saves two of the eight filterings of each step.
+#[derive(Debug, Clone)]
+pub struct SsimTarget {
+    w: usize,
+    h: usize,
+    /// Per channel: (y, μy, E[y²]).
+    planes: Vec<[Vec<f32>; 3]>,
+}
+
+fn window() -> Vec<f32> {
+    gaussian_window(1.5, 3.5).into_iter().map(|v| v as f32).collect()
+}
+
+impl SsimTarget {
+    /// From the `w`×`h` image `target` with `channels` interleaved channels.
+    pub fn new(target: &[f32], w: usize, h: usize, channels: usize) -> SsimTarget {
+        let k = window();
+        let planes = (0..channels)
+            .into_par_iter()
+            .map(|c| {
+                let y: Vec<f32> = (0..w * h).map(|i| target[i * channels + c]).collect();
+                let my = filter_zero(&y, w, &k);
+                let syy = filter_zero(&y.iter().map(|v| v * v).collect::<Vec<_>>(), w, &k);
+                [y, my, syy]
+            })
+            .collect();
+        SsimTarget { w, h, planes }
+    }
 }
 
 /// Adds `weight · (1 − SSIM(render, target))` (training SSIM, see the module text) over `channels` interleaved
@@ -174,48 +348,38 @@ pub fn ssim_loss(
     weight: f32,
     grad: &mut [f32],
 ) -> (f64, f64) {
-    let k: Vec<f32> = gaussian_window(1.5, 3.5).into_iter().map(|v| v as f32).collect();
-    let (c1, c2) = (1e-4f32, 9e-4f32);
+    ssim_loss_to(render, &SsimTarget::new(target, w, h, channels), weight, grad)
+}
+
+/// [`ssim_loss`] against a prepared target.
+pub fn ssim_loss_to(render: &[f32], target: &SsimTarget, weight: f32, grad: &mut [f32]) -> (f64, f64) {
+    let k = window();
+    let (w, h, channels) = (target.w, target.h, target.planes.len());
     let n = (w * h * channels) as f32;
     // Channels in parallel: each returns its SSIM sum and its gradient (one value a pixel).
-    let per: Vec<(f64, Vec<f32>)> = (0..channels)
-        .into_par_iter()
-        .map(|c| {
+    let per: Vec<(f64, Vec<f32>)> = target
+        .planes
+        .par_iter()
+        .enumerate()
+        .map(|(c, [y, my, syy])| {
             let x: Vec<f32> = (0..w * h).map(|i| render[i * channels + c]).collect();
-            let y: Vec<f32> = (0..w * h).map(|i| target[i * channels + c]).collect();
-            let f = |v: &[f32]| filter_zero(v, w, h, &k);
+            let f = |v: &[f32]| filter_zero(v, w, &k);
             let mx = f(&x);
-            let my = f(&y);
             let sxx = f(&x.iter().map(|v| v * v).collect::<Vec<_>>());
-            let syy = f(&y.iter().map(|v| v * v).collect::<Vec<_>>());
-            let sxy = f(&x.iter().zip(&y).map(|(p, q)| p * q).collect::<Vec<_>>());
+            let sxy = f(&x.iter().zip(y).map(|(p, q)| p * q).collect::<Vec<_>>());
             let mut d_mu = vec![0f32; w * h];
             let mut d_sxx = vec![0f32; w * h];
             let mut d_sxy = vec![0f32; w * h];
-            // Rows in parallel.
+            let row = |v: usize| v * w..(v + 1) * w;
             let ssim_sum: f64 = d_mu
                 .par_chunks_mut(w)
                 .zip(d_sxx.par_chunks_mut(w))
                 .zip(d_sxy.par_chunks_mut(w))
                 .enumerate()
+                .with_min_len(8)
                 .map(|(v, ((dm, dxx), dxy))| {
-                    let mut sum = 0f64;
-                    for u in 0..w {
-                        let i = v * w + u;
-                        let (ux, uy) = (mx[i], my[i]);
-                        let a1 = 2.0 * ux * uy + c1;
-                        let a2 = 2.0 * (sxy[i] - ux * uy) + c2;
-                        let b1 = ux * ux + uy * uy + c1;
-                        let b2 = (sxx[i] - ux * ux) + (syy[i] - uy * uy) + c2;
-                        let bb = b1 * b2;
-                        let s = a1 * a2 / bb;
-                        sum += s as f64;
-                        // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (μx, E[x²], E[xy] independent), without dividing by A1, A2.
-                        dm[u] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
-                        dxx[u] = -s / b2;
-                        dxy[u] = 2.0 * a1 / bb;
-                    }
-                    sum
+                    let r = row(v);
+                    ssim_row(&mx[r.clone()], &my[r.clone()], &sxx[r.clone()], &syy[r.clone()], &sxy[r], dm, dxx, dxy)
                 })
                 .sum();
             let mut gc = Vec::new();
@@ -281,6 +445,33 @@ mod tests {
         let td: Vec<f32> = t.iter().map(|v| v + 1.0).collect();
         fd_check(&|x, g| l1_loss(x, &td, 3, Some(&mask), 1.5, g), &x);
         fd_check(&|x, g| ssim_loss(x, &clean, w, h, 3, 0.5, g).0, &x);
+    }
+
+    #[test]
+    fn filtering_matches_a_direct_convolution() {
+        // Whatever kernel the CPU dispatches to (AVX2 + FMA here), against a direct 2-D sum in f64.
+        let (w, h) = (23, 14);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let img: Vec<f32> = (0..w * h).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let k = window();
+        let r = (k.len() / 2) as isize;
+        let out = filter_zero(&img, w, &k);
+        for v in 0..h as isize {
+            for u in 0..w as isize {
+                let mut want = 0f64;
+                for dy in -r..=r {
+                    for dx in -r..=r {
+                        let (x, y) = (u + dx, v + dy);
+                        if x >= 0 && y >= 0 && x < w as isize && y < h as isize {
+                            let kk = k[(dx + r) as usize] as f64 * k[(dy + r) as usize] as f64;
+                            want += kk * img[y as usize * w + x as usize] as f64;
+                        }
+                    }
+                }
+                let got = out[v as usize * w + u as usize] as f64;
+                assert!((got - want).abs() < 1e-5, "({u}, {v}): {got} vs {want}");
+            }
+        }
     }
 
     #[test]

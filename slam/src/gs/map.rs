@@ -15,7 +15,7 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Point3};
 
 use super::frame::{Frame, fill_all, fill_holes};
-use super::loss::{gradient_loss, l1_loss, ssim_loss};
+use super::loss::{SsimTarget, gradient_loss, l1_loss, ssim_loss_to};
 use super::model::{Adam, GaussianGrads, Gaussians, sigmoid};
 use super::render::{RenderOutput, Renderer};
 use super::{GsConfig, MapConfig};
@@ -53,7 +53,15 @@ pub struct Mapper {
 }
 
 /// The map loss of one view (Eq. 23 without the opacity term) and its pixel gradients.
-fn map_view_loss(out: &RenderOutput, frame: &Frame, cfg: &GsConfig, dl_c: &mut [f32], dl_d: &mut [f32]) -> f64 {
+/// `ssim`: the frame's prepared SSIM side (none when β = 0).
+fn map_view_loss(
+    out: &RenderOutput,
+    frame: &Frame,
+    ssim: Option<&SsimTarget>,
+    cfg: &GsConfig,
+    dl_c: &mut [f32],
+    dl_d: &mut [f32],
+) -> f64 {
     let mc = &cfg.map;
     let (w, h) = (out.width, out.height);
     dl_c.fill(0.0);
@@ -63,8 +71,8 @@ fn map_view_loss(out: &RenderOutput, frame: &Frame, cfg: &GsConfig, dl_c: &mut [
     loss += gradient_loss(&out.color, &frame.rgb, w, h, 3, None, l2, dl_c);
     loss += l1_loss(&out.depth, &frame.depth, 1, None, mc.w_depth_l1, dl_d);
     loss += l1_loss(&out.color, &frame.rgb, 3, None, mc.w_rgb_l1, dl_c);
-    if mc.beta_ssim > 0.0 {
-        loss += ssim_loss(&out.color, &frame.rgb, w, h, 3, mc.beta_ssim, dl_c).0;
+    if let Some(t) = ssim {
+        loss += ssim_loss_to(&out.color, t, mc.beta_ssim, dl_c).0;
     }
     loss
 }
@@ -86,11 +94,19 @@ fn optimise(
     let n = gaussians.len();
     let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
+    // The SSIM's target side of each view, once (the views do not change while they are optimised).
+    let ssim: Vec<Option<SsimTarget>> = views
+        .iter()
+        .map(|(f, _, _)| {
+            let c = &f.camera;
+            (mc.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3))
+        })
+        .collect();
     let (mut out, mut gr) = (RenderOutput::default(), GaussianGrads::default());
     for &k in schedule {
         let (view, pose, is_current) = views[k];
         renderer.render_into(gaussians, &pose, &mut out);
-        let loss = map_view_loss(&out, view, cfg, &mut dl_c, &mut dl_d);
+        let loss = map_view_loss(&out, view, ssim[k].as_ref(), cfg, &mut dl_c, &mut dl_d);
         if is_current {
             if loss_first.is_nan() {
                 loss_first = loss;

@@ -195,7 +195,7 @@ fn backward_tile_avx2<const FULL: bool, const SIL: bool>(
     backward_tile_body::<FULL, SIL>(list, grads, ox, oy, b)
 }
 
-fn has_avx2() -> bool {
+pub(crate) fn has_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
