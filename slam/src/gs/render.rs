@@ -161,17 +161,26 @@ impl TileOut {
 
 /// Per-pixel backward state of one tile.
 struct TileBack {
+    /// Transmittance in front of the current splat (the walk goes front to back).
     t: [f32; TPX],
     walked: [f32; TPX],
     /// ∂L/∂(r, g, b, depth, silhouette) of each pixel.
     gch: [[f32; TPX]; 5],
-    /// Colour, depth and silhouette composited behind the current splat.
-    acc: [[f32; TPX]; 5],
+    /// Σ_c ∂L/∂C_c · C_c over the pixel's final values.
+    g_final: [f32; TPX],
+    /// The same sum over what is composited up to and including the current splat.
+    g_front: [f32; TPX],
 }
 
 impl TileBack {
     fn new() -> Box<TileBack> {
-        Box::new(TileBack { t: [1.0; TPX], walked: [0.0; TPX], gch: [[0.0; TPX]; 5], acc: [[0.0; TPX]; 5] })
+        Box::new(TileBack {
+            t: [1.0; TPX],
+            walked: [0.0; TPX],
+            gch: [[0.0; TPX]; 5],
+            g_final: [0.0; TPX],
+            g_front: [0.0; TPX],
+        })
     }
 }
 
@@ -327,9 +336,13 @@ fn lane_sum(a: &[f32; TPX]) -> f32 {
     s.iter().sum()
 }
 
-/// The backward pass of one tile: walks `list` back to front from each pixel's last composited splat and writes
-/// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`). `b` holds each pixel's
-/// final transmittance in `t`, the number of entries it walked and its ∂L/∂(C, D, S) (0 for pixels to skip).
+/// The backward pass of one tile: walks `list` front to back up to each pixel's last composited splat and writes
+/// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`). `b` comes with `t` = 1,
+/// each pixel's walked count, its ∂L/∂(C, D, S) (0 for pixels to skip) and `g_final` = Σ ∂L/∂C·C.
+/// Front to back, what lies behind splat i follows from the final values less what is composited so far:
+/// ∂L/∂α_i = T_i Σ_c g_c c_i − (G_final − G_≤i) / (1 − α_i), with G = Σ_c g_c C_c. So the loop carries T (a
+/// multiply) and one running sum per pixel, instead of T (a divide, on the loop-carried path) and one composite
+/// per channel as the back-to-front walk does.
 /// Without `FULL` only what the pose needs (u, v, s, depth) is summed; without `SIL` the silhouette gradient is
 /// taken as zero.
 #[inline(always)]
@@ -344,11 +357,9 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
     let n_max = (b.walked.iter().fold(0f32, |a, &w| a.max(w)) as usize).min(list.len());
     // Entries no pixel reached have no gradient.
     grads[n_max..].fill([0.0; 8]);
-    for a in &mut b.acc {
-        a.fill(0.0);
-    }
+    b.g_front.fill(0.0);
     let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE_H]);
-    for m in (0..n_max).rev() {
+    for m in 0..n_max {
         let sp = &list[m];
         let (x0, x1, y0, y1) = footprint(sp, ox, oy);
         if y0 > y1 {
@@ -371,6 +382,8 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                 let fx = ox + x as f32 - sp.u;
                 let gxs = seg_ref(&gx, x);
                 let t = seg(&mut b.t, i);
+                let front = seg(&mut b.g_front, i);
+                let fin = seg_ref(&b.g_final, i);
                 let walked = seg_ref(&b.walked, i);
                 let g = [
                     seg_ref(&b.gch[0], i),
@@ -379,8 +392,6 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                     seg_ref(&b.gch[3], i),
                     seg_ref(&b.gch[4], i),
                 ];
-                let [a0, a1, a2, a3, a4] = &mut b.acc;
-                let acc = [seg(a0, i), seg(a1, i), seg(a2, i), seg(a3, i), seg(a4, i)];
                 for l in 0..VL {
                     let dx = fx + LANE_X[l];
                     let q = dx * dx + dy2;
@@ -389,15 +400,17 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                     let rawc = raw.min(ALPHA_MAX);
                     let reached = (mf < walked[l]) as u32 as f32;
                     let alpha = (rawc - ALPHA_MIN).max(0.0) * ALPHA_K * reached;
-                    t[l] /= 1.0 - alpha;
-                    let wgt = alpha * t[l];
-                    let mut dl_dalpha = 0f32;
+                    let tl = t[l];
+                    let wgt = alpha * tl;
+                    let mut gci = 0f32;
                     for c in 0..nch {
-                        let d = ch[c] - acc[c][l];
-                        dl_dalpha += g[c][l] * d;
-                        acc[c][l] += alpha * d;
+                        gci += g[c][l] * ch[c];
                     }
-                    dl_dalpha *= t[l];
+                    let gf = front[l] + wgt * gci;
+                    front[l] = gf;
+                    let keep = 1.0 - alpha;
+                    t[l] = tl * keep;
+                    let dl_dalpha = tl * gci - (fin[l] - gf) / keep;
                     if FULL {
                         e[4][l] += wgt * g[0][l];
                         e[5][l] += wgt * g[1][l];
@@ -488,7 +501,6 @@ pub struct RenderOutput {
     pub depth: Vec<f32>,
     /// Silhouette (Eq. 12) in [0, 1].
     pub silhouette: Vec<f32>,
-    final_t: Vec<f32>,
     /// Number of tile entries walked per pixel.
     n_walked: Vec<u32>,
     splats: Vec<Splat>,
@@ -661,18 +673,16 @@ impl Renderer {
         out.color.resize(w * h * 3, 0.0);
         out.depth.resize(w * h, 0.0);
         out.silhouette.resize(w * h, 0.0);
-        out.final_t.resize(w * h, 1.0);
         out.n_walked.resize(w * h, 0);
-        let RenderOutput { color, depth, silhouette, final_t, n_walked, .. } = out;
+        let RenderOutput { color, depth, silhouette, n_walked, .. } = out;
         let rows = TILE_H * w;
         color
             .par_chunks_mut(rows * 3)
             .zip(depth.par_chunks_mut(rows))
             .zip(silhouette.par_chunks_mut(rows))
-            .zip(final_t.par_chunks_mut(rows))
             .zip(n_walked.par_chunks_mut(rows))
             .enumerate()
-            .for_each(|(ty, ((((col, dep), sil), ft), nw))| {
+            .for_each(|(ty, (((col, dep), sil), nw))| {
                 let mut local: Vec<Lite> = Vec::new();
                 let mut o = TileOut::new();
                 let rows_in = (h - ty * TILE_H).min(TILE_H);
@@ -692,7 +702,6 @@ impl Renderer {
                             col[3 * i + 2] = o.c[2][b];
                             dep[i] = o.d[b];
                             sil[i] = 1.0 - o.t[b];
-                            ft[i] = o.t[b];
                             nw[i] = o.walked[b] as u32;
                         }
                     }
@@ -763,8 +772,9 @@ impl Renderer {
         let sil = dl_sil.iter().any(|&v| v != 0.0);
         let (w, h) = (out.width, out.height);
         let (tw, th) = self.tiles();
-        let RenderOutput { entries, offsets, lites, n_walked, final_t, splats, scratch, .. } = out;
-        let (entries, offsets, lites, n_walked, final_t) = (&*entries, &*offsets, &*lites, &*n_walked, &*final_t);
+        let RenderOutput { entries, offsets, lites, n_walked, color, depth, silhouette, splats, scratch, .. } = out;
+        let (entries, offsets, lites, n_walked) = (&*entries, &*offsets, &*lites, &*n_walked);
+        let (color, depth, silhouette) = (&*color, &*depth, &*silhouette);
         // Per-entry gradients: [du, dv, ds, d_opacity, dr, dg, db, d_depth]. Every entry is written below (the
         // tile kernel zeroes what it does not reach), so the reused buffer needs no clearing.
         let eg = &mut scratch.entry_grads;
@@ -790,6 +800,7 @@ impl Renderer {
                     let cols_in = (w - tx * TILE_W).min(TILE_W);
                     b.t.fill(1.0);
                     b.walked.fill(0.0);
+                    b.g_final.fill(0.0);
                     for gc in &mut b.gch {
                         gc.fill(0.0);
                     }
@@ -802,11 +813,12 @@ impl Renderer {
                             if n_walked[i] == 0 || gp == [0.0; 5] {
                                 continue;
                             }
+                            let fin = [color[3 * i], color[3 * i + 1], color[3 * i + 2], depth[i], silhouette[i]];
                             let bi = ly * STRIDE + lx;
                             b.walked[bi] = n_walked[i] as f32;
-                            b.t[bi] = final_t[i];
                             for c in 0..5 {
                                 b.gch[c][bi] = gp[c];
+                                b.g_final[bi] += gp[c] * fin[c];
                             }
                             any = true;
                         }
