@@ -76,7 +76,7 @@ fn bench(c: &mut Criterion) {
         ) * pose(6);
         let (entries, walked) = mapper.renderer.render(&mapper.gaussians, &pose(6).inverse()).work();
         eprintln!(
-            "{w}x{h}: {} Gaussians, {} keyframes, {entries} tile entries, {walked:.1} list entries walked a pixel",
+            "{w}x{h}: {} Gaussians, {} keyframes, {entries} tile entries, {walked:.1} list entries walked a tile",
             mapper.gaussians.len(),
             mapper.keyframes.len()
         );

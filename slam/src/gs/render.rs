@@ -15,9 +15,14 @@
 //! tiles with the 16 pixels as lanes wasted most lanes on splats that touch a few of them and gathered each splat
 //! nine times a render: this layout is 2.3× faster at 640×480.
 //!
-//! Backward: for each pixel, the same splats are walked back to front from the stored final transmittance,
-//! recovering the transmittance by division (α ≤ 0.99 keeps that well conditioned) and the colour "behind" each
-//! splat by a running sum, which gives ∂L/∂α, ∂L/∂c, ∂L/∂d per (tile, splat) entry; entries are summed per splat,
+//! A pixel's state is its transmittance alone, negative once it has ended (early termination): no liveness or
+//! per-pixel walk count is stored, only how far each tile walked, since on this CPU the tile loops are bound by
+//! their loads and stores.
+//!
+//! Backward: each tile walks its list front to back again as far as the forward did, repeating the forward's
+//! compositing decisions bit for bit, and takes what lies behind each splat as the final values less what is
+//! composited so far (one running sum of ∂L/∂C·C per pixel), which gives ∂L/∂α, ∂L/∂c, ∂L/∂d per (tile, splat)
+//! entry; entries are summed per splat,
 //! then chained through the projection to the centre, log radius, opacity logit and colour, and to a left se(3)
 //! perturbation of the camera pose:
 //! `T_camera_world ← Exp(ξ) · T_camera_world`, ξ = (ρ, φ), so ∂p_c/∂ρ = I and ∂p_c/∂φ = −[p_c]×. Tracking takes
@@ -131,39 +136,36 @@ fn footprint(sp: &Lite, ox: f32, oy: f32) -> (usize, usize, usize, usize) {
 
 /// Per-pixel forward state of one tile, in padded rows (`STRIDE` apart).
 struct TileOut {
+    /// Transmittance; negative (−T) once the pixel has ended, and −1 outside the image, so that no separate
+    /// liveness buffer has to be loaded and stored: a pixel composites only while T > 0.
     t: [f32; TPX],
     c: [[f32; TPX]; 3],
     d: [f32; TPX],
-    walked: [f32; TPX],
-    /// 1 while the pixel is inside the image and still compositing.
-    live: [f32; TPX],
 }
 
 impl TileOut {
     fn new() -> Box<TileOut> {
-        Box::new(TileOut { t: [1.0; TPX], c: [[0.0; TPX]; 3], d: [0.0; TPX], walked: [0.0; TPX], live: [0.0; TPX] })
+        Box::new(TileOut { t: [-1.0; TPX], c: [[0.0; TPX]; 3], d: [0.0; TPX] })
     }
 
     /// Resets the buffers for the tile whose in-image part is `cols` × `rows` pixels.
     fn reset(&mut self, cols: usize, rows: usize) {
-        self.t.fill(1.0);
+        self.t.fill(-1.0);
+        for y in 0..rows {
+            self.t[y * STRIDE..y * STRIDE + cols].fill(1.0);
+        }
         for c in &mut self.c {
             c.fill(0.0);
         }
         self.d.fill(0.0);
-        self.walked.fill(0.0);
-        self.live.fill(0.0);
-        for y in 0..rows {
-            self.live[y * STRIDE..y * STRIDE + cols].fill(1.0);
-        }
     }
 }
 
 /// Per-pixel backward state of one tile.
 struct TileBack {
-    /// Transmittance in front of the current splat (the walk goes front to back).
+    /// Transmittance in front of the current splat (the walk goes front to back), negative once the pixel ended,
+    /// as in [`TileOut`].
     t: [f32; TPX],
-    walked: [f32; TPX],
     /// ∂L/∂(r, g, b, depth, silhouette) of each pixel.
     gch: [[f32; TPX]; 5],
     /// Σ_c ∂L/∂C_c · C_c over the pixel's final values.
@@ -174,13 +176,7 @@ struct TileBack {
 
 impl TileBack {
     fn new() -> Box<TileBack> {
-        Box::new(TileBack {
-            t: [1.0; TPX],
-            walked: [0.0; TPX],
-            gch: [[0.0; TPX]; 5],
-            g_final: [0.0; TPX],
-            g_front: [0.0; TPX],
-        })
+        Box::new(TileBack { t: [1.0; TPX], gch: [[0.0; TPX]; 5], g_final: [0.0; TPX], g_front: [0.0; TPX] })
     }
 }
 
@@ -188,7 +184,7 @@ impl TileBack {
 /// chosen at run time; the release profile does not set `target-cpu`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn forward_tile_avx2(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
+fn forward_tile_avx2(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
     forward_tile_body(list, ox, oy, o)
 }
 
@@ -196,12 +192,13 @@ fn forward_tile_avx2(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
 #[target_feature(enable = "avx2,fma")]
 fn backward_tile_avx2<const FULL: bool, const SIL: bool>(
     list: &[Lite],
+    n_max: usize,
     grads: &mut [[f32; 8]],
     ox: f32,
     oy: f32,
     b: &mut TileBack,
 ) {
-    backward_tile_body::<FULL, SIL>(list, grads, ox, oy, b)
+    backward_tile_body::<FULL, SIL>(list, n_max, grads, ox, oy, b)
 }
 
 pub(crate) fn has_avx2() -> bool {
@@ -214,7 +211,8 @@ pub(crate) fn has_avx2() -> bool {
     false
 }
 
-fn forward_tile(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
+/// Returns how many entries of `list` the tile walked before every pixel had ended.
+fn forward_tile(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
@@ -226,6 +224,7 @@ fn forward_tile(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
 /// `sil`: whether any pixel has a silhouette gradient (the losses here have none, which saves a channel).
 fn backward_tile<const FULL: bool>(
     list: &[Lite],
+    n_max: usize,
     grads: &mut [[f32; 8]],
     ox: f32,
     oy: f32,
@@ -237,16 +236,16 @@ fn backward_tile<const FULL: bool>(
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
         return unsafe {
             if sil {
-                backward_tile_avx2::<FULL, true>(list, grads, ox, oy, b)
+                backward_tile_avx2::<FULL, true>(list, n_max, grads, ox, oy, b)
             } else {
-                backward_tile_avx2::<FULL, false>(list, grads, ox, oy, b)
+                backward_tile_avx2::<FULL, false>(list, n_max, grads, ox, oy, b)
             }
         };
     }
     if sil {
-        backward_tile_body::<FULL, true>(list, grads, ox, oy, b)
+        backward_tile_body::<FULL, true>(list, n_max, grads, ox, oy, b)
     } else {
-        backward_tile_body::<FULL, false>(list, grads, ox, oy, b)
+        backward_tile_body::<FULL, false>(list, n_max, grads, ox, oy, b)
     }
 }
 
@@ -272,17 +271,30 @@ fn falloff(sp: &Lite, ox: f32, oy: f32, x0: usize, x1: usize, gx: &mut [f32; STR
     }
 }
 
-/// Composites `list` (front to back) over the tile whose top-left pixel is (`ox`, `oy`), visiting each splat's
-/// footprint only. `o` comes reset ([`TileOut::reset`]).
+/// One pixel's compositing step with a splat of pre-clamp opacity·falloff `raw`, at transmittance `t` (negative:
+/// ended): returns (α, the weight α·T, the new transmittance), α and the weight 0 where the pixel does not composite.
+/// Shared by the forward and the backward pass, which repeats the forward's decisions bit for bit from it.
 #[inline(always)]
-fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
+fn composite(raw: f32, t: f32) -> (f32, f32, f32) {
+    let alpha = (raw.min(ALPHA_MAX) - ALPHA_MIN).max(0.0) * ALPHA_K;
+    let w0 = alpha * t;
+    // Early termination (3DGS): the splat that would take T below T_MIN ends the pixel, uncomposited. An ended
+    // pixel (t < 0) never passes the test again: t − α·t < 0.
+    let on = (t - w0) >= T_MIN;
+    if on { (alpha, w0, t - w0) } else { (0.0, 0.0, -t.abs()) }
+}
+
+/// Composites `list` (front to back) over the tile whose top-left pixel is (`ox`, `oy`), visiting each splat's
+/// footprint only. `o` comes reset ([`TileOut::reset`]). Returns how many entries the tile walked: all of them, or
+/// fewer where every pixel ended early.
+#[inline(always)]
+fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
     let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE_H]);
     for (n, sp) in list.iter().enumerate() {
         // Early termination of the whole tile, checked now and then.
-        if n % 32 == 31 && lane_sum(&o.live) == 0.0 {
-            break;
+        if n % 32 == 31 && lane_max(&o.t) <= 0.0 {
+            return n;
         }
-        let next = (n + 1) as f32;
         let (x0, x1, y0, y1) = footprint(sp, ox, oy);
         if y0 > y1 {
             continue;
@@ -295,50 +307,42 @@ fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) {
                 let i = y * STRIDE + x;
                 let g = seg_ref(&gx, x);
                 let t = seg(&mut o.t, i);
-                let live = seg(&mut o.live, i);
-                let walked = seg(&mut o.walked, i);
                 let dep = seg(&mut o.d, i);
                 let [c0, c1, c2] = &mut o.c;
                 let (c0, c1, c2) = (seg(c0, i), seg(c1, i), seg(c2, i));
-                // Branch-free (masks as 0/1 factors), so that the lane loop vectorises. Outside the footprint
-                // o·G < 1/255, so α is 0 there without a separate test.
+                // Branch-free (selects), so that the lane loop vectorises. Outside the footprint o·G < 1/255, so
+                // α is 0 there without a separate test.
                 for l in 0..VL {
-                    let raw = (g[l] * gyo).min(ALPHA_MAX);
-                    let alpha = (raw - ALPHA_MIN).max(0.0) * ALPHA_K;
-                    let tl = t[l];
-                    let w0 = alpha * tl;
-                    // Early termination (3DGS): the splat that would take T below T_MIN ends the pixel, uncomposited.
-                    let on = live[l] * (((tl - w0) >= T_MIN) as u32 as f32);
-                    live[l] = on;
-                    let wgt = w0 * on;
+                    let (_, wgt, tn) = composite(g[l] * gyo, t[l]);
                     c0[l] += sp.color[0] * wgt;
                     c1[l] += sp.color[1] * wgt;
                     c2[l] += sp.color[2] * wgt;
                     dep[l] += sp.depth * wgt;
-                    t[l] = tl - wgt;
-                    walked[l] = if wgt > 0.0 { next } else { walked[l] };
+                    t[l] = tn;
                 }
                 x += VL;
             }
         }
     }
+    list.len()
 }
 
-/// Sum of a buffer in `VL` partial sums (a serial sum would not vectorise).
+/// Largest value of a buffer, in `VL` partial maxima (a serial fold would not vectorise).
 #[inline(always)]
-fn lane_sum(a: &[f32; TPX]) -> f32 {
-    let mut s = [0f32; VL];
+fn lane_max(a: &[f32; TPX]) -> f32 {
+    let mut m = [f32::MIN; VL];
     for chunk in a.chunks_exact(VL) {
         for l in 0..VL {
-            s[l] += chunk[l];
+            m[l] = m[l].max(chunk[l]);
         }
     }
-    s.iter().sum()
+    m.iter().fold(f32::MIN, |a, &b| a.max(b))
 }
 
-/// The backward pass of one tile: walks `list` front to back up to each pixel's last composited splat and writes
+/// The backward pass of one tile: walks the first `n_max` entries of `list` (as far as the forward pass walked)
+/// front to back, repeating the forward's compositing decisions ([`composite`]), and writes
 /// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`). `b` comes with `t` = 1,
-/// each pixel's walked count, its ∂L/∂(C, D, S) (0 for pixels to skip) and `g_final` = Σ ∂L/∂C·C.
+/// each pixel's ∂L/∂(C, D, S) (0 outside the image and for pixels to skip) and `g_final` = Σ ∂L/∂C·C.
 /// Front to back, what lies behind splat i follows from the final values less what is composited so far:
 /// ∂L/∂α_i = T_i Σ_c g_c c_i − (G_final − G_≤i) / (1 − α_i), with G = Σ_c g_c C_c. So the loop carries T (a
 /// multiply) and one running sum per pixel, instead of T (a divide, on the loop-carried path) and one composite
@@ -348,13 +352,14 @@ fn lane_sum(a: &[f32; TPX]) -> f32 {
 #[inline(always)]
 fn backward_tile_body<const FULL: bool, const SIL: bool>(
     list: &[Lite],
+    n_max: usize,
     grads: &mut [[f32; 8]],
     ox: f32,
     oy: f32,
     b: &mut TileBack,
 ) {
     let nch = if SIL { 5 } else { 4 };
-    let n_max = (b.walked.iter().fold(0f32, |a, &w| a.max(w)) as usize).min(list.len());
+    let n_max = n_max.min(list.len());
     // Entries no pixel reached have no gradient.
     grads[n_max..].fill([0.0; 8]);
     b.g_front.fill(0.0);
@@ -368,14 +373,13 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
         }
         falloff(sp, ox, oy, x0, x1, &mut gx, &mut gy);
         let ch = [sp.color[0], sp.color[1], sp.color[2], sp.depth, 1.0];
-        let k2 = 2.0 * sp.inv_2s2;
-        let inv_s = 1.0 / sp.s;
-        let mf = m as f32;
         let mut e = [[0f32; VL]; 8];
         for y in y0..=y1 {
             let dy = oy + y as f32 - sp.v;
-            let dy2 = dy * dy;
             let gyr = gy[y];
+            // As the forward computes it, so that the decisions match bit for bit.
+            let gyo = gyr * sp.opacity;
+            let dy2 = dy * dy;
             let mut x = x0;
             while x <= x1 {
                 let i = y * STRIDE + x;
@@ -384,7 +388,6 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                 let t = seg(&mut b.t, i);
                 let front = seg(&mut b.g_front, i);
                 let fin = seg_ref(&b.g_final, i);
-                let walked = seg_ref(&b.walked, i);
                 let g = [
                     seg_ref(&b.gch[0], i),
                     seg_ref(&b.gch[1], i),
@@ -394,48 +397,46 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                 ];
                 for l in 0..VL {
                     let dx = fx + LANE_X[l];
-                    let q = dx * dx + dy2;
                     let gauss = gxs[l] * gyr;
-                    let raw = sp.opacity * gauss;
-                    let rawc = raw.min(ALPHA_MAX);
-                    let reached = (mf < walked[l]) as u32 as f32;
-                    let alpha = (rawc - ALPHA_MIN).max(0.0) * ALPHA_K * reached;
+                    let raw = gxs[l] * gyo;
                     let tl = t[l];
-                    let wgt = alpha * tl;
+                    let (alpha, wgt, tn) = composite(raw, tl);
+                    t[l] = tn;
                     let mut gci = 0f32;
                     for c in 0..nch {
                         gci += g[c][l] * ch[c];
                     }
                     let gf = front[l] + wgt * gci;
                     front[l] = gf;
-                    let keep = 1.0 - alpha;
-                    t[l] = tl * keep;
-                    let dl_dalpha = tl * gci - (fin[l] - gf) / keep;
+                    let dl_dalpha = tl * gci - (fin[l] - gf) / (1.0 - alpha);
                     if FULL {
                         e[4][l] += wgt * g[0][l];
                         e[5][l] += wgt * g[1][l];
                         e[6][l] += wgt * g[2][l];
                     }
                     e[7][l] += wgt * g[3][l];
-                    // α is linear in o·G between the clamps.
-                    let lin = reached * (((raw < ALPHA_MAX) & (raw > ALPHA_MIN)) as u32 as f32);
-                    let gg = dl_dalpha * ALPHA_K * lin;
+                    // α is linear in o·G between the clamps (α > 0: composited and above 1/255); the slope
+                    // ALPHA_K and the other per-splat factors are applied to the sums below.
+                    let gg = dl_dalpha * (((alpha > 0.0) & (raw < ALPHA_MAX)) as u32 as f32);
                     if FULL {
                         e[3][l] += gg * gauss;
                     }
-                    let dpow = gg * raw * k2;
-                    e[0][l] += dpow * dx;
-                    e[1][l] += dpow * dy;
-                    e[2][l] += dpow * q * inv_s;
+                    let p = gg * raw;
+                    e[0][l] += p * dx;
+                    e[1][l] += p * dy;
+                    e[2][l] += p * (dx * dx + dy2);
                 }
                 x += VL;
             }
         }
+        // ∂(o·G)/∂(u, v) = o·G·(dx, dy)·2k, ∂(o·G)/∂s = o·G·(dx² + dy²)·2k/s with k = 1/2s².
+        let k2 = 2.0 * sp.inv_2s2 * ALPHA_K;
+        let scale = [k2, k2, k2 / sp.s, ALPHA_K, 1.0, 1.0, 1.0, 1.0];
         let out = &mut grads[m];
         for c in 0..8 {
             // Pairwise, so the reduction does not serialise.
             let s = &e[c];
-            out[c] = ((s[0] + s[1]) + (s[2] + s[3])) + ((s[4] + s[5]) + (s[6] + s[7]));
+            out[c] = scale[c] * (((s[0] + s[1]) + (s[2] + s[3])) + ((s[4] + s[5]) + (s[6] + s[7])));
         }
     }
 }
@@ -501,8 +502,8 @@ pub struct RenderOutput {
     pub depth: Vec<f32>,
     /// Silhouette (Eq. 12) in [0, 1].
     pub silhouette: Vec<f32>,
-    /// Number of tile entries walked per pixel.
-    n_walked: Vec<u32>,
+    /// Per tile: how many entries of its list the forward pass walked (the backward walks as far).
+    tile_walked: Vec<u32>,
     splats: Vec<Splat>,
     /// Entries (splat indices) of tile k are `entries[offsets[k]..offsets[k + 1]]`, front to back.
     offsets: Vec<usize>,
@@ -519,10 +520,11 @@ impl RenderOutput {
         self.splats.len()
     }
 
-    /// (tile entries, tile-list entries up to a pixel's last composited splat, on average): the renderer's work.
+    /// (tile entries, tile-list entries walked before the tile's pixels ended, on average over tiles): the
+    /// renderer's work.
     pub fn work(&self) -> (usize, f64) {
-        let walked: u64 = self.n_walked.iter().map(|&n| n as u64).sum();
-        (self.entries.len(), walked as f64 / self.n_walked.len().max(1) as f64)
+        let walked: u64 = self.tile_walked.iter().map(|&n| n as u64).sum();
+        (self.entries.len(), walked as f64 / self.tile_walked.len().max(1) as f64)
     }
 
     /// Map indices of the visible Gaussians.
@@ -673,14 +675,14 @@ impl Renderer {
         out.color.resize(w * h * 3, 0.0);
         out.depth.resize(w * h, 0.0);
         out.silhouette.resize(w * h, 0.0);
-        out.n_walked.resize(w * h, 0);
-        let RenderOutput { color, depth, silhouette, n_walked, .. } = out;
+        out.tile_walked.resize(tw * th, 0);
+        let RenderOutput { color, depth, silhouette, tile_walked, .. } = out;
         let rows = TILE_H * w;
         color
             .par_chunks_mut(rows * 3)
             .zip(depth.par_chunks_mut(rows))
             .zip(silhouette.par_chunks_mut(rows))
-            .zip(n_walked.par_chunks_mut(rows))
+            .zip(tile_walked.par_chunks_mut(tw))
             .enumerate()
             .for_each(|(ty, (((col, dep), sil), nw))| {
                 let mut local: Vec<Lite> = Vec::new();
@@ -692,7 +694,7 @@ impl Renderer {
                     local.clear();
                     local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| lites[j as usize]));
                     o.reset(cols_in, rows_in);
-                    forward_tile(&local, (tx * TILE_W) as f32, (ty * TILE_H) as f32, &mut o);
+                    nw[tx] = forward_tile(&local, (tx * TILE_W) as f32, (ty * TILE_H) as f32, &mut o) as u32;
                     for ly in 0..rows_in {
                         for lx in 0..cols_in {
                             let b = ly * STRIDE + lx;
@@ -701,8 +703,7 @@ impl Renderer {
                             col[3 * i + 1] = o.c[1][b];
                             col[3 * i + 2] = o.c[2][b];
                             dep[i] = o.d[b];
-                            sil[i] = 1.0 - o.t[b];
-                            nw[i] = o.walked[b] as u32;
+                            sil[i] = 1.0 - o.t[b].abs();
                         }
                     }
                 }
@@ -772,8 +773,8 @@ impl Renderer {
         let sil = dl_sil.iter().any(|&v| v != 0.0);
         let (w, h) = (out.width, out.height);
         let (tw, th) = self.tiles();
-        let RenderOutput { entries, offsets, lites, n_walked, color, depth, silhouette, splats, scratch, .. } = out;
-        let (entries, offsets, lites, n_walked) = (&*entries, &*offsets, &*lites, &*n_walked);
+        let RenderOutput { entries, offsets, lites, tile_walked, color, depth, silhouette, splats, scratch, .. } = out;
+        let (entries, offsets, lites, tile_walked) = (&*entries, &*offsets, &*lites, &*tile_walked);
         let (color, depth, silhouette) = (&*color, &*depth, &*silhouette);
         // Per-entry gradients: [du, dv, ds, d_opacity, dr, dg, db, d_depth]. Every entry is written below (the
         // tile kernel zeroes what it does not reach), so the reused buffer needs no clearing.
@@ -799,7 +800,6 @@ impl Renderer {
                     let ent = &mut row[lo - base..hi - base];
                     let cols_in = (w - tx * TILE_W).min(TILE_W);
                     b.t.fill(1.0);
-                    b.walked.fill(0.0);
                     b.g_final.fill(0.0);
                     for gc in &mut b.gch {
                         gc.fill(0.0);
@@ -810,12 +810,11 @@ impl Renderer {
                             let i = (ty * TILE_H + ly) * w + tx * TILE_W + lx;
                             let gp =
                                 [dl_color[3 * i], dl_color[3 * i + 1], dl_color[3 * i + 2], dl_depth[i], dl_sil[i]];
-                            if n_walked[i] == 0 || gp == [0.0; 5] {
+                            if gp == [0.0; 5] {
                                 continue;
                             }
                             let fin = [color[3 * i], color[3 * i + 1], color[3 * i + 2], depth[i], silhouette[i]];
                             let bi = ly * STRIDE + lx;
-                            b.walked[bi] = n_walked[i] as f32;
                             for c in 0..5 {
                                 b.gch[c][bi] = gp[c];
                                 b.g_final[bi] += gp[c] * fin[c];
@@ -823,13 +822,15 @@ impl Renderer {
                             any = true;
                         }
                     }
-                    if !any {
+                    let n_max = tile_walked[k] as usize;
+                    if !any || n_max == 0 {
                         ent.fill([0.0; 8]);
                         continue;
                     }
                     local.clear();
                     local.extend(entries[lo..hi].iter().map(|&j| lites[j as usize]));
-                    backward_tile::<FULL>(&local, ent, (tx * TILE_W) as f32, (ty * TILE_H) as f32, &mut b, sil);
+                    let (ox, oy) = ((tx * TILE_W) as f32, (ty * TILE_H) as f32);
+                    backward_tile::<FULL>(&local, n_max, ent, ox, oy, &mut b, sil);
                 }
             });
         }
@@ -1061,5 +1062,26 @@ mod tests {
         let o = r.render(&b, &Isometry3::identity());
         assert_eq!(o.visible(), 0);
         assert!(o.silhouette.iter().all(|&s| s == 0.0));
+    }
+
+    #[test]
+    fn the_backward_pass_stops_where_the_forward_did() {
+        // Three near, nearly opaque layers end the centre pixels (T below 1e-4) before a small far splat, which is
+        // then drawn nowhere there: its colour must get exactly no gradient, and the layers must get theirs.
+        let r = Renderer::new(cam());
+        let mut g = Gaussians::default();
+        for z in [1.0, 1.2, 1.4] {
+            g.push([0.0, 0.0, z], 0.4, 0.99, [0.2, 0.5, 0.8]);
+        }
+        g.push([0.0, 0.0, 4.0], 0.04, 0.99, [1.0, 0.0, 0.0]);
+        let mut out = r.render(&g, &Isometry3::identity());
+        let i = 15 * 40 + 20;
+        assert!(out.silhouette[i] > 0.9998, "centre silhouette {}", out.silhouette[i]);
+        assert!(out.color[3 * i] < 0.21, "the far splat shows through: {:?}", &out.color[3 * i..3 * i + 3]);
+        let n = 40 * 30;
+        let (dc, dd, ds) = (vec![1.0f32; 3 * n], vec![0.5f32; n], vec![0.3f32; n]);
+        let (grads, _) = r.backward(&g, &mut out, &dc, &dd, &ds);
+        assert_eq!(grads.colors[3], [0.0; 3], "hidden splat");
+        assert!(grads.colors[0][0] > 0.1, "front layer {:?}", grads.colors[0]);
     }
 }
