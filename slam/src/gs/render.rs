@@ -168,15 +168,14 @@ struct TileBack {
     t: [f32; TPX],
     /// ∂L/∂(r, g, b, depth, silhouette) of each pixel.
     gch: [[f32; TPX]; 5],
-    /// Σ_c ∂L/∂C_c · C_c over the pixel's final values.
-    g_final: [f32; TPX],
-    /// The same sum over what is composited up to and including the current splat.
-    g_front: [f32; TPX],
+    /// Σ_c ∂L/∂C_c · C_c over what is composited behind the current splat: the final values' sum to start with,
+    /// less each splat's share as the walk passes it.
+    behind: [f32; TPX],
 }
 
 impl TileBack {
     fn new() -> Box<TileBack> {
-        Box::new(TileBack { t: [1.0; TPX], gch: [[0.0; TPX]; 5], g_final: [0.0; TPX], g_front: [0.0; TPX] })
+        Box::new(TileBack { t: [1.0; TPX], gch: [[0.0; TPX]; 5], behind: [0.0; TPX] })
     }
 }
 
@@ -342,7 +341,8 @@ fn lane_max(a: &[f32; TPX]) -> f32 {
 /// The backward pass of one tile: walks the first `n_max` entries of `list` (as far as the forward pass walked)
 /// front to back, repeating the forward's compositing decisions ([`composite`]), and writes
 /// ∂L/∂(u, v, s, opacity, r, g, b, depth) of every entry to `grads` (same order as `list`). `b` comes with `t` = 1,
-/// each pixel's ∂L/∂(C, D, S) (0 outside the image and for pixels to skip) and `g_final` = Σ ∂L/∂C·C.
+/// each pixel's ∂L/∂(C, D, S) (0 outside the image and for pixels to skip) and `behind` = Σ ∂L/∂C·C of its final
+/// values.
 /// Front to back, what lies behind splat i follows from the final values less what is composited so far:
 /// ∂L/∂α_i = T_i Σ_c g_c c_i − (G_final − G_≤i) / (1 − α_i), with G = Σ_c g_c C_c. So the loop carries T (a
 /// multiply) and one running sum per pixel, instead of T (a divide, on the loop-carried path) and one composite
@@ -362,7 +362,6 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
     let n_max = n_max.min(list.len());
     // Entries no pixel reached have no gradient.
     grads[n_max..].fill([0.0; 8]);
-    b.g_front.fill(0.0);
     let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE_H]);
     for m in 0..n_max {
         let sp = &list[m];
@@ -386,8 +385,7 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                 let fx = ox + x as f32 - sp.u;
                 let gxs = seg_ref(&gx, x);
                 let t = seg(&mut b.t, i);
-                let front = seg(&mut b.g_front, i);
-                let fin = seg_ref(&b.g_final, i);
+                let behind = seg(&mut b.behind, i);
                 let g = [
                     seg_ref(&b.gch[0], i),
                     seg_ref(&b.gch[1], i),
@@ -406,9 +404,9 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                     for c in 0..nch {
                         gci += g[c][l] * ch[c];
                     }
-                    let gf = front[l] + wgt * gci;
-                    front[l] = gf;
-                    let dl_dalpha = tl * gci - (fin[l] - gf) / (1.0 - alpha);
+                    let bh = behind[l] - wgt * gci;
+                    behind[l] = bh;
+                    let dl_dalpha = tl * gci - bh / (1.0 - alpha);
                     if FULL {
                         e[4][l] += wgt * g[0][l];
                         e[5][l] += wgt * g[1][l];
@@ -800,7 +798,7 @@ impl Renderer {
                     let ent = &mut row[lo - base..hi - base];
                     let cols_in = (w - tx * TILE_W).min(TILE_W);
                     b.t.fill(1.0);
-                    b.g_final.fill(0.0);
+                    b.behind.fill(0.0);
                     for gc in &mut b.gch {
                         gc.fill(0.0);
                     }
@@ -817,7 +815,7 @@ impl Renderer {
                             let bi = ly * STRIDE + lx;
                             for c in 0..5 {
                                 b.gch[c][bi] = gp[c];
-                                b.g_final[bi] += gp[c] * fin[c];
+                                b.behind[bi] += gp[c] * fin[c];
                             }
                             any = true;
                         }
