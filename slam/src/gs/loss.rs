@@ -11,7 +11,7 @@
 
 use rayon::prelude::*;
 
-use super::render::has_avx2;
+use super::render::{has_avx2, madd};
 use crate::eval::image::gaussian_window;
 
 /// Σ x² in eight partial sums (a single running sum does not vectorise).
@@ -131,12 +131,6 @@ pub fn l1_loss(
             loss
         })
         .sum()
-}
-
-/// `a·b + c`, fused where the caller runs with FMA (a plain `mul_add` would be a library call without it).
-#[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA { a.mul_add(b, c) } else { a * b + c }
 }
 
 /// One row of the horizontal pass: `row = Σ_j k_j · pad[j..j + w]` (`pad`: the row with `k.len() / 2` zeros each

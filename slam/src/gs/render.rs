@@ -76,6 +76,12 @@ pub fn fast_exp(x: f32) -> f32 {
     f32::from_bits((ni.wrapping_add(127) as u32).wrapping_shl(23)) * p
 }
 
+/// `a·b + c`, fused where the caller runs with FMA (a plain `mul_add` would be a library call without it).
+#[inline(always)]
+pub(crate) fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
 /// The part of a splat the tile loops read, packed (40 bytes).
 #[derive(Debug, Clone, Copy, Default)]
 struct Lite {
@@ -184,7 +190,7 @@ impl TileBack {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn forward_tile_avx2(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
-    forward_tile_body(list, ox, oy, o)
+    forward_tile_body::<true>(list, ox, oy, o)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -197,7 +203,7 @@ fn backward_tile_avx2<const FULL: bool, const SIL: bool>(
     oy: f32,
     b: &mut TileBack,
 ) {
-    backward_tile_body::<FULL, SIL>(list, n_max, grads, ox, oy, b)
+    backward_tile_body::<FULL, SIL, true>(list, n_max, grads, ox, oy, b)
 }
 
 pub(crate) fn has_avx2() -> bool {
@@ -210,17 +216,19 @@ pub(crate) fn has_avx2() -> bool {
     false
 }
 
-/// Returns how many entries of `list` the tile walked before every pixel had ended.
-fn forward_tile(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
+/// Returns how many entries of `list` the tile walked before every pixel had ended. `wide`: use the AVX2 kernel
+/// where the CPU has it.
+fn forward_tile(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut, wide: bool) -> usize {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
+    if wide && has_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
         return unsafe { forward_tile_avx2(list, ox, oy, o) };
     }
-    forward_tile_body(list, ox, oy, o)
+    forward_tile_body::<false>(list, ox, oy, o)
 }
 
 /// `sil`: whether any pixel has a silhouette gradient (the losses here have none, which saves a channel).
+#[allow(clippy::too_many_arguments)]
 fn backward_tile<const FULL: bool>(
     list: &[Lite],
     n_max: usize,
@@ -229,9 +237,10 @@ fn backward_tile<const FULL: bool>(
     oy: f32,
     b: &mut TileBack,
     sil: bool,
+    wide: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
+    if wide && has_avx2() {
         // SAFETY: the CPU supports AVX2 and FMA (checked at run time).
         return unsafe {
             if sil {
@@ -242,9 +251,9 @@ fn backward_tile<const FULL: bool>(
         };
     }
     if sil {
-        backward_tile_body::<FULL, true>(list, n_max, grads, ox, oy, b)
+        backward_tile_body::<FULL, true, false>(list, n_max, grads, ox, oy, b)
     } else {
-        backward_tile_body::<FULL, false>(list, n_max, grads, ox, oy, b)
+        backward_tile_body::<FULL, false, false>(list, n_max, grads, ox, oy, b)
     }
 }
 
@@ -287,7 +296,7 @@ fn composite(raw: f32, t: f32) -> (f32, f32, f32) {
 /// footprint only. `o` comes reset ([`TileOut::reset`]). Returns how many entries the tile walked: all of them, or
 /// fewer where every pixel ended early.
 #[inline(always)]
-fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
+fn forward_tile_body<const FMA: bool>(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
     let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE_H]);
     for (n, sp) in list.iter().enumerate() {
         // Early termination of the whole tile, checked now and then.
@@ -313,10 +322,10 @@ fn forward_tile_body(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize 
                 // α is 0 there without a separate test.
                 for l in 0..VL {
                     let (_, wgt, tn) = composite(g[l] * gyo, t[l]);
-                    c0[l] += sp.color[0] * wgt;
-                    c1[l] += sp.color[1] * wgt;
-                    c2[l] += sp.color[2] * wgt;
-                    dep[l] += sp.depth * wgt;
+                    c0[l] = madd::<FMA>(sp.color[0], wgt, c0[l]);
+                    c1[l] = madd::<FMA>(sp.color[1], wgt, c1[l]);
+                    c2[l] = madd::<FMA>(sp.color[2], wgt, c2[l]);
+                    dep[l] = madd::<FMA>(sp.depth, wgt, dep[l]);
                     t[l] = tn;
                 }
                 x += VL;
@@ -348,9 +357,9 @@ fn lane_max(a: &[f32; TPX]) -> f32 {
 /// multiply) and one running sum per pixel, instead of T (a divide, on the loop-carried path) and one composite
 /// per channel as the back-to-front walk does.
 /// Without `FULL` only what the pose needs (u, v, s, depth) is summed; without `SIL` the silhouette gradient is
-/// taken as zero.
+/// taken as zero. With `FMA` the sums are fused multiply-adds (the AVX2 build).
 #[inline(always)]
-fn backward_tile_body<const FULL: bool, const SIL: bool>(
+fn backward_tile_body<const FULL: bool, const SIL: bool, const FMA: bool>(
     list: &[Lite],
     n_max: usize,
     grads: &mut [[f32; 8]],
@@ -402,27 +411,27 @@ fn backward_tile_body<const FULL: bool, const SIL: bool>(
                     t[l] = tn;
                     let mut gci = 0f32;
                     for c in 0..nch {
-                        gci += g[c][l] * ch[c];
+                        gci = madd::<FMA>(g[c][l], ch[c], gci);
                     }
-                    let bh = behind[l] - wgt * gci;
+                    let bh = madd::<FMA>(-wgt, gci, behind[l]);
                     behind[l] = bh;
-                    let dl_dalpha = tl * gci - bh / (1.0 - alpha);
+                    let dl_dalpha = madd::<FMA>(tl, gci, -(bh / (1.0 - alpha)));
                     if FULL {
-                        e[4][l] += wgt * g[0][l];
-                        e[5][l] += wgt * g[1][l];
-                        e[6][l] += wgt * g[2][l];
+                        for c in 0..3 {
+                            e[4 + c][l] = madd::<FMA>(wgt, g[c][l], e[4 + c][l]);
+                        }
                     }
-                    e[7][l] += wgt * g[3][l];
+                    e[7][l] = madd::<FMA>(wgt, g[3][l], e[7][l]);
                     // α is linear in o·G between the clamps (α > 0: composited and above 1/255); the slope
                     // ALPHA_K and the other per-splat factors are applied to the sums below.
                     let gg = dl_dalpha * (((alpha > 0.0) & (raw < ALPHA_MAX)) as u32 as f32);
                     if FULL {
-                        e[3][l] += gg * gauss;
+                        e[3][l] = madd::<FMA>(gg, gauss, e[3][l]);
                     }
                     let p = gg * raw;
-                    e[0][l] += p * dx;
-                    e[1][l] += p * dy;
-                    e[2][l] += p * (dx * dx + dy2);
+                    e[0][l] = madd::<FMA>(p, dx, e[0][l]);
+                    e[1][l] = madd::<FMA>(p, dy, e[1][l]);
+                    e[2][l] = madd::<FMA>(p, madd::<FMA>(dx, dx, dy2), e[2][l]);
                 }
                 x += VL;
             }
@@ -535,11 +544,14 @@ impl RenderOutput {
 #[derive(Debug, Clone)]
 pub struct Renderer {
     pub camera: PinholeCamera,
+    /// Whether the tile loops may use the AVX2 kernels (false only in the tests of the baseline ones, which are
+    /// what an aarch64 host such as the robot's Pi runs).
+    wide: bool,
 }
 
 impl Renderer {
     pub fn new(camera: PinholeCamera) -> Renderer {
-        Renderer { camera }
+        Renderer { camera, wide: true }
     }
 
     fn tiles(&self) -> (usize, usize) {
@@ -692,7 +704,8 @@ impl Renderer {
                     local.clear();
                     local.extend(entries[offsets[k]..offsets[k + 1]].iter().map(|&j| lites[j as usize]));
                     o.reset(cols_in, rows_in);
-                    nw[tx] = forward_tile(&local, (tx * TILE_W) as f32, (ty * TILE_H) as f32, &mut o) as u32;
+                    let (ox, oy) = ((tx * TILE_W) as f32, (ty * TILE_H) as f32);
+                    nw[tx] = forward_tile(&local, ox, oy, &mut o, self.wide) as u32;
                     for ly in 0..rows_in {
                         for lx in 0..cols_in {
                             let b = ly * STRIDE + lx;
@@ -828,7 +841,7 @@ impl Renderer {
                     local.clear();
                     local.extend(entries[lo..hi].iter().map(|&j| lites[j as usize]));
                     let (ox, oy) = ((tx * TILE_W) as f32, (ty * TILE_H) as f32);
-                    backward_tile::<FULL>(&local, n_max, ent, ox, oy, &mut b, sil);
+                    backward_tile::<FULL>(&local, n_max, ent, ox, oy, &mut b, sil, self.wide);
                 }
             });
         }
@@ -1030,6 +1043,36 @@ mod tests {
         // The pose sums run in rayon's reduction tree, whose shape may differ between runs.
         for k in 0..6 {
             assert!((gp[k] - gpose[k]).abs() <= 1e-9 * (1.0 + gpose[k].abs()), "pose {k}: {} vs {}", gp[k], gpose[k]);
+        }
+    }
+
+    #[test]
+    fn the_baseline_kernels_agree_with_the_dispatched_ones() {
+        // On an AVX2 machine this compares the 8-lane FMA kernels with the baseline ones (SSE2 here, NEON on an
+        // aarch64 host); elsewhere both are the baseline. They differ by the rounding of fused multiply-adds only:
+        // the compositing decisions are the same (no fused operation in them).
+        let (wide, base) = (Renderer::new(cam()), Renderer { wide: false, ..Renderer::new(cam()) });
+        let g = scene(7, 80);
+        let pose = Isometry3::from_parts(Translation3::new(0.03, 0.01, -0.05), UnitQuaternion::identity());
+        let n = 40 * 30;
+        let wc: Vec<f32> = (0..3 * n).map(|i| ((i % 7) as f32 - 3.0) * 0.1).collect();
+        let wd: Vec<f32> = (0..n).map(|i| ((i % 5) as f32 - 2.0) * 0.1).collect();
+        let ws = vec![0.05f32; n];
+        let (mut a, mut b) = (wide.render(&g, &pose), base.render(&g, &pose));
+        assert_eq!(a.tile_walked, b.tile_walked);
+        let close = |x: &[f32], y: &[f32], what: &str| {
+            for (k, (p, q)) in x.iter().zip(y).enumerate() {
+                assert!((p - q).abs() <= 1e-5 * (1.0 + q.abs()), "{what} {k}: {p} vs {q}");
+            }
+        };
+        close(&a.color, &b.color, "colour");
+        close(&a.depth, &b.depth, "depth");
+        close(&a.silhouette, &b.silhouette, "silhouette");
+        let (ga, pa) = wide.backward(&g, &mut a, &wc, &wd, &ws);
+        let (gb, pb) = base.backward(&g, &mut b, &wc, &wd, &ws);
+        close(&ga.flat(), &gb.flat(), "gradient");
+        for k in 0..6 {
+            assert!((pa[k] - pb[k]).abs() <= 1e-4 * (1.0 + pb[k].abs()), "pose {k}: {} vs {}", pa[k], pb[k]);
         }
     }
 
