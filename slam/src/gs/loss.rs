@@ -189,20 +189,35 @@ fn vpass(tmp: &[f32], h: usize, k: &[f32], v: usize, row: &mut [f32]) {
     vpass_body::<false>(tmp, h, k, v, row)
 }
 
-/// Separable filtering of the `w`-wide image `img` with `k` and zero padding.
-fn filter_zero(img: &[f32], w: usize, k: &[f32]) -> Vec<f32> {
-    let h = img.len() / w;
+/// Separable filtering with `k` and zero padding of the `w`×`h` image whose row `v` `src(v, row)` writes, into
+/// `out`, through `tmp` (both resized; every value is written, so reused buffers need no clearing). The source
+/// as a function lets a caller filter x², x·y... without making those images first.
+fn filter_into(
+    w: usize,
+    h: usize,
+    k: &[f32],
+    src: impl Fn(usize, &mut [f32]) + Sync,
+    tmp: &mut Vec<f32>,
+    out: &mut Vec<f32>,
+) {
     let r = k.len() / 2;
-    let mut tmp = vec![0f32; w * h];
+    tmp.resize(w * h, 0.0);
+    out.resize(w * h, 0.0);
     tmp.par_chunks_mut(w).enumerate().with_min_len(8).for_each_init(
         || vec![0f32; w + 2 * r],
         |pad, (v, row)| {
-            pad[r..r + w].copy_from_slice(&img[v * w..(v + 1) * w]);
+            src(v, &mut pad[r..r + w]);
             hpass(pad, k, row);
         },
     );
-    let mut out = vec![0f32; w * h];
-    out.par_chunks_mut(w).enumerate().with_min_len(8).for_each(|(v, row)| vpass(&tmp, h, k, v, row));
+    let tmp = &*tmp;
+    out.par_chunks_mut(w).enumerate().with_min_len(8).for_each(|(v, row)| vpass(tmp, h, k, v, row));
+}
+
+/// [`filter_into`] of the `w`-wide image `img`, into new buffers.
+fn filter_zero(img: &[f32], w: usize, k: &[f32]) -> Vec<f32> {
+    let (mut tmp, mut out) = (Vec::new(), Vec::new());
+    filter_into(w, img.len() / w, k, |v, row| row.copy_from_slice(&img[v * w..(v + 1) * w]), &mut tmp, &mut out);
     out
 }
 
@@ -240,11 +255,13 @@ fn ssim_row_body(
         let a2 = 2.0 * (sxy[u] - ux * uy) + c2;
         let b1 = ux * ux + uy * uy + c1;
         let b2 = (sxx[u] - ux * ux) + (syy[u] - uy * uy) + c2;
-        let bb = b1 * b2;
-        let s = a1 * a2 / bb;
-        dm[u] = (2.0 * uy * a2 - 2.0 * uy * a1) / bb - s * (2.0 * ux / b1 - 2.0 * ux / b2);
-        dxx[u] = -s / b2;
-        dxy[u] = 2.0 * a1 / bb;
+        // Two divisions rather than five.
+        let (ib1, ib2) = (1.0 / b1, 1.0 / b2);
+        let ibb = ib1 * ib2;
+        let s = a1 * a2 * ibb;
+        dm[u] = 2.0 * uy * (a2 - a1) * ibb - s * 2.0 * ux * (ib1 - ib2);
+        dxx[u] = -s * ib2;
+        dxy[u] = 2.0 * a1 * ibb;
         s
     }
     // Eight partial sums (one running sum would not vectorise). The slices cut to one length, so that the bounds
@@ -331,6 +348,15 @@ impl SsimTarget {
     }
 }
 
+/// Working buffers of [`ssim_loss_to`], per channel, for a loop that calls it again and again: fresh ones would
+/// be tens of megabytes a call at 640×480 to allocate and clear.
+#[derive(Debug, Clone, Default)]
+pub struct SsimScratch {
+    /// Per channel: x, the filter's intermediate, then μx, E[x²], E[xy] (after the SSIM map: the filtered
+    /// derivatives), then ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy].
+    per: Vec<[Vec<f32>; 8]>,
+}
+
 /// Adds `weight · (1 − SSIM(render, target))` (training SSIM, see the module text) over `channels` interleaved
 /// channels and its gradient with respect to `render`; returns the loss and the SSIM.
 pub fn ssim_loss(
@@ -342,30 +368,50 @@ pub fn ssim_loss(
     weight: f32,
     grad: &mut [f32],
 ) -> (f64, f64) {
-    ssim_loss_to(render, &SsimTarget::new(target, w, h, channels), weight, grad)
+    let t = SsimTarget::new(target, w, h, channels);
+    ssim_loss_to(render, &t, weight, grad, &mut SsimScratch::default())
 }
 
-/// [`ssim_loss`] against a prepared target.
-pub fn ssim_loss_to(render: &[f32], target: &SsimTarget, weight: f32, grad: &mut [f32]) -> (f64, f64) {
+/// [`ssim_loss`] against a prepared target, with reused working buffers.
+pub fn ssim_loss_to(
+    render: &[f32],
+    target: &SsimTarget,
+    weight: f32,
+    grad: &mut [f32],
+    scratch: &mut SsimScratch,
+) -> (f64, f64) {
     let k = window();
     let (w, h, channels) = (target.w, target.h, target.planes.len());
     let n = (w * h * channels) as f32;
-    // Channels in parallel: each returns its SSIM sum and its gradient (one value a pixel).
-    let per: Vec<(f64, Vec<f32>)> = target
-        .planes
-        .par_iter()
+    scratch.per.resize_with(channels, Default::default);
+    let row = |v: usize| v * w..(v + 1) * w;
+    // Channels in parallel (each filtering in parallel by rows too).
+    let ssim_sum: f64 = scratch
+        .per
+        .par_iter_mut()
+        .zip(target.planes.par_iter())
         .enumerate()
-        .map(|(c, [y, my, syy])| {
-            let x: Vec<f32> = (0..w * h).map(|i| render[i * channels + c]).collect();
-            let f = |v: &[f32]| filter_zero(v, w, &k);
-            let mx = f(&x);
-            let sxx = f(&x.iter().map(|v| v * v).collect::<Vec<_>>());
-            let sxy = f(&x.iter().zip(y).map(|(p, q)| p * q).collect::<Vec<_>>());
-            let mut d_mu = vec![0f32; w * h];
-            let mut d_sxx = vec![0f32; w * h];
-            let mut d_sxy = vec![0f32; w * h];
-            let row = |v: usize| v * w..(v + 1) * w;
-            let ssim_sum: f64 = d_mu
+        .map(|(c, (bufs, [y, my, syy]))| {
+            let [x, tmp, mx, sxx, sxy, d_mu, d_sxx, d_sxy] = bufs;
+            x.resize(w * h, 0.0);
+            x.par_chunks_mut(w).enumerate().with_min_len(8).for_each(|(v, xr)| {
+                for (u, o) in xr.iter_mut().enumerate() {
+                    *o = render[(v * w + u) * channels + c];
+                }
+            });
+            let x = &*x;
+            filter_into(w, h, &k, |v, o| o.copy_from_slice(&x[row(v)]), tmp, mx);
+            filter_into(w, h, &k, |v, o| o.iter_mut().zip(&x[row(v)]).for_each(|(o, p)| *o = p * p), tmp, sxx);
+            let xy = |v: usize, o: &mut [f32]| {
+                for ((o, p), q) in o.iter_mut().zip(&x[row(v)]).zip(&y[row(v)]) {
+                    *o = p * q;
+                }
+            };
+            filter_into(w, h, &k, xy, tmp, sxy);
+            for d in [&mut *d_mu, &mut *d_sxx, &mut *d_sxy] {
+                d.resize(w * h, 0.0);
+            }
+            let sum: f64 = d_mu
                 .par_chunks_mut(w)
                 .zip(d_sxx.par_chunks_mut(w))
                 .zip(d_sxy.par_chunks_mut(w))
@@ -376,24 +422,30 @@ pub fn ssim_loss_to(render: &[f32], target: &SsimTarget, weight: f32, grad: &mut
                     ssim_row(&mx[r.clone()], &my[r.clone()], &sxx[r.clone()], &syy[r.clone()], &sxy[r], dm, dxx, dxy)
                 })
                 .sum();
-            let mut gc = Vec::new();
             if weight != 0.0 {
-                // The adjoint of zero-padded filtering with a symmetric window is the same filtering.
-                let g_mu = f(&d_mu);
-                let g_xx = f(&d_sxx);
-                let g_xy = f(&d_sxy);
-                let scale = -weight / n;
-                gc = (0..w * h).map(|i| scale * (g_mu[i] + 2.0 * x[i] * g_xx[i] + y[i] * g_xy[i])).collect();
+                // The adjoint of zero-padded filtering with a symmetric window is the same filtering; the
+                // filtered derivatives take the place of μx, E[x²], E[xy], which are no longer needed.
+                for (d, o) in [(&*d_mu, &mut *mx), (&*d_sxx, &mut *sxx), (&*d_sxy, &mut *sxy)] {
+                    filter_into(w, h, &k, |v, r| r.copy_from_slice(&d[row(v)]), tmp, o);
+                }
             }
-            (ssim_sum, gc)
+            sum
         })
-        .collect();
-    let mut ssim_sum = 0f64;
-    for (c, (sum, gc)) in per.into_iter().enumerate() {
-        ssim_sum += sum;
-        for (i, g) in gc.into_iter().enumerate() {
-            grad[i * channels + c] += g;
-        }
+        .sum();
+    if weight != 0.0 {
+        // ∂/∂x = filtered ∂S/∂μx + 2x · filtered ∂S/∂E[x²] + y · filtered ∂S/∂E[xy], into the interleaved
+        // gradient, rows in parallel.
+        let scale = -weight / n;
+        let per = &scratch.per;
+        grad.par_chunks_mut(w * channels).enumerate().with_min_len(8).for_each(|(v, gr)| {
+            for (c, (bufs, [y, _, _])) in per.iter().zip(&target.planes).enumerate() {
+                let [x, _, g_mu, g_xx, g_xy, ..] = bufs;
+                for u in 0..w {
+                    let i = v * w + u;
+                    gr[u * channels + c] += scale * (g_mu[i] + 2.0 * x[i] * g_xx[i] + y[i] * g_xy[i]);
+                }
+            }
+        });
     }
     let ssim = ssim_sum / n as f64;
     (weight as f64 * (1.0 - ssim), ssim)
@@ -466,6 +518,25 @@ mod tests {
                 assert!((got - want).abs() < 1e-5, "({u}, {v}): {got} vs {want}");
             }
         }
+    }
+
+    #[test]
+    fn reused_ssim_buffers_give_the_same_results() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut img = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(0.0..1.0)).collect() };
+        let (w, h) = (19, 15);
+        let (x, y) = (img(w * h * 3), img(w * h * 3));
+        let (big_x, big_y) = (img(31 * 22 * 3), img(31 * 22 * 3));
+        let mut fresh = vec![0f32; w * h * 3];
+        let want = ssim_loss(&x, &y, w, h, 3, 0.5, &mut fresh);
+        // Buffers left behind by a larger image, then this one.
+        let mut scratch = SsimScratch::default();
+        let mut g_big = vec![0f32; big_x.len()];
+        ssim_loss_to(&big_x, &SsimTarget::new(&big_y, 31, 22, 3), 0.5, &mut g_big, &mut scratch);
+        let mut reused = vec![0f32; w * h * 3];
+        let got = ssim_loss_to(&x, &SsimTarget::new(&y, w, h, 3), 0.5, &mut reused, &mut scratch);
+        assert_eq!(got, want);
+        assert_eq!(reused, fresh);
     }
 
     #[test]

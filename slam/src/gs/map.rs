@@ -15,7 +15,7 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Point3};
 
 use super::frame::{Frame, fill_all, fill_holes};
-use super::loss::{SsimTarget, gradient_loss, l1_loss, ssim_loss_to};
+use super::loss::{SsimScratch, SsimTarget, gradient_loss, l1_loss, ssim_loss_to};
 use super::model::{Adam, GaussianGrads, Gaussians, sigmoid};
 use super::render::{RenderOutput, Renderer};
 use super::{GsConfig, MapConfig};
@@ -57,7 +57,7 @@ pub struct Mapper {
 fn map_view_loss(
     out: &RenderOutput,
     frame: &Frame,
-    ssim: Option<&SsimTarget>,
+    ssim: Option<(&SsimTarget, &mut SsimScratch)>,
     cfg: &GsConfig,
     dl_c: &mut [f32],
     dl_d: &mut [f32],
@@ -71,8 +71,8 @@ fn map_view_loss(
     loss += gradient_loss(&out.color, &frame.rgb, w, h, 3, None, l2, dl_c);
     loss += l1_loss(&out.depth, &frame.depth, 1, None, mc.w_depth_l1, dl_d);
     loss += l1_loss(&out.color, &frame.rgb, 3, None, mc.w_rgb_l1, dl_c);
-    if let Some(t) = ssim {
-        loss += ssim_loss_to(&out.color, t, mc.beta_ssim, dl_c).0;
+    if let Some((t, scratch)) = ssim {
+        loss += ssim_loss_to(&out.color, t, mc.beta_ssim, dl_c, scratch).0;
     }
     loss
 }
@@ -102,11 +102,13 @@ fn optimise(
             (mc.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3))
         })
         .collect();
+    let mut ssim_scratch = SsimScratch::default();
     let (mut out, mut gr) = (RenderOutput::default(), GaussianGrads::default());
     for &k in schedule {
         let (view, pose, is_current) = views[k];
         renderer.render_into(gaussians, &pose, &mut out);
-        let loss = map_view_loss(&out, view, ssim[k].as_ref(), cfg, &mut dl_c, &mut dl_d);
+        let ssim_k = ssim[k].as_ref().map(|t| (t, &mut ssim_scratch));
+        let loss = map_view_loss(&out, view, ssim_k, cfg, &mut dl_c, &mut dl_d);
         if is_current {
             if loss_first.is_nan() {
                 loss_first = loss;
