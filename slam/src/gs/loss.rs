@@ -26,6 +26,21 @@ fn sum_sq(x: &[f32]) -> f32 {
     chunks.remainder().iter().map(|v| v * v).sum::<f32>() + acc.iter().sum::<f32>()
 }
 
+/// Which values of row `v` count: the target is finite and the mask (if any) allows the pixel.
+fn valid_row(target: &[f32], mask: Option<&[bool]>, w: usize, ch: usize, v: usize, out: &mut [bool]) {
+    let t = &target[v * w * ch..(v + 1) * w * ch];
+    match mask {
+        None => out.iter_mut().zip(t).for_each(|(o, t)| *o = t.is_finite()),
+        Some(m) => {
+            for (u, &mk) in m[v * w..(v + 1) * w].iter().enumerate() {
+                for c in 0..ch {
+                    out[u * ch + c] = mk && t[u * ch + c].is_finite();
+                }
+            }
+        }
+    }
+}
+
 /// Adds `weight · Σ ‖∇r − ∇t‖² / n_pixels` over the `channels` interleaved channels of `render` against `target`
 /// and its gradient to `grad`. A pixel counts where `target` is finite and `mask` (if any) is true at both ends.
 #[allow(clippy::too_many_arguments)]
@@ -39,64 +54,67 @@ pub fn gradient_loss(
     weight: f32,
     grad: &mut [f32],
 ) -> f64 {
-    if weight == 0.0 {
+    if weight == 0.0 || w == 0 || h == 0 {
         return 0.0;
     }
     let norm = weight / (w * h) as f32;
     let ch = channels;
     let rl = w * ch;
-    // Which values count: the target is finite and the mask (if any) allows the pixel.
-    let valid: Vec<bool> = (0..w * h * ch)
-        .into_par_iter()
-        .with_min_len(4096)
-        .map(|i| target[i].is_finite() && mask.is_none_or(|m| m[i / ch]))
-        .collect();
-    // The residual of each difference to the right (ex) and down (ey), 0 where it does not count; rows in parallel,
-    // then each pixel gathers its share of the gradient from the differences it takes part in. The inner loops run
-    // over a row's values as selects, so they vectorise.
-    let (mut ex, mut ey) = (vec![0f32; w * h * ch], vec![0f32; w * h * ch]);
     let row = |v: usize| v * rl..(v + 1) * rl;
-    let loss: f64 = ex
-        .par_chunks_mut(rl)
-        .zip(ey.par_chunks_mut(rl))
-        .enumerate()
-        .map(|(v, (rx, ry))| {
-            let (r0, t0, va) = (&render[row(v)], &target[row(v)], &valid[row(v)]);
-            // To the right: value k against k + ch in the same row.
-            for k in 0..rl - ch {
-                let e = (r0[k + ch] - r0[k]) - (t0[k + ch] - t0[k]);
-                rx[k] = if va[k] & va[k + ch] { e } else { 0.0 };
-            }
-            rx[rl - ch..].fill(0.0);
-            if v + 1 < h {
-                let (r1, t1, vb) = (&render[row(v + 1)], &target[row(v + 1)], &valid[row(v + 1)]);
-                for k in 0..rl {
-                    let e = (r1[k] - r0[k]) - (t1[k] - t0[k]);
-                    ry[k] = if va[k] & vb[k] { e } else { 0.0 };
-                }
-            } else {
-                ry.fill(0.0);
-            }
-            (norm * (sum_sq(rx) + sum_sq(ry))) as f64
-        })
-        .sum();
-    let k2 = 2.0 * norm;
-    grad.par_chunks_mut(rl).enumerate().for_each(|(v, gr)| {
-        let (x, y) = (&ex[row(v)], &ey[row(v)]);
+    // The residual of each difference to the right (of row v) and down (from row v to v + 1), 0 where it does not
+    // count. The inner loops run over a row's values as selects, so they vectorise.
+    let right = |v: usize, va: &[bool], rx: &mut [f32]| {
+        let (r0, t0) = (&render[row(v)], &target[row(v)]);
+        for k in 0..rl - ch {
+            let e = (r0[k + ch] - r0[k]) - (t0[k + ch] - t0[k]);
+            rx[k] = if va[k] & va[k + ch] { e } else { 0.0 };
+        }
+        rx[rl - ch..].fill(0.0);
+    };
+    let down = |v: usize, va: &[bool], vb: &[bool], ry: &mut [f32]| {
+        let (r0, t0, r1, t1) = (&render[row(v)], &target[row(v)], &render[row(v + 1)], &target[row(v + 1)]);
         for k in 0..rl {
-            gr[k] -= k2 * (x[k] + y[k]);
+            let e = (r1[k] - r0[k]) - (t1[k] - t0[k]);
+            ry[k] = if va[k] & vb[k] { e } else { 0.0 };
         }
-        for k in ch..rl {
-            gr[k] += k2 * x[k - ch];
-        }
-        if v > 0 {
-            let up = &ey[row(v - 1)];
-            for k in 0..rl {
-                gr[k] += k2 * up[k];
-            }
-        }
-    });
-    loss
+    };
+    // One pass, rows in parallel: each row makes its own differences and the one down from the row above (made
+    // twice rather than stored), counts its own in the loss, and gathers its pixels' share of the gradient.
+    let k2 = 2.0 * norm;
+    grad.par_chunks_mut(rl)
+        .enumerate()
+        .with_min_len(4)
+        .map_init(
+            || (vec![false; 3 * rl], vec![0f32; 3 * rl]),
+            |(va, res), (v, gr)| {
+                let (v_up, rest) = va.split_at_mut(rl);
+                let (v_here, v_down) = rest.split_at_mut(rl);
+                let (rx, rest) = res.split_at_mut(rl);
+                let (ry, ry_up) = rest.split_at_mut(rl);
+                valid_row(target, mask, w, ch, v, v_here);
+                right(v, v_here, rx);
+                if v + 1 < h {
+                    valid_row(target, mask, w, ch, v + 1, v_down);
+                    down(v, v_here, v_down, ry);
+                } else {
+                    ry.fill(0.0);
+                }
+                if v > 0 {
+                    valid_row(target, mask, w, ch, v - 1, v_up);
+                    down(v - 1, v_up, v_here, ry_up);
+                } else {
+                    ry_up.fill(0.0);
+                }
+                for k in 0..rl {
+                    gr[k] += k2 * (ry_up[k] - rx[k] - ry[k]);
+                }
+                for k in ch..rl {
+                    gr[k] += k2 * rx[k - ch];
+                }
+                (norm * (sum_sq(rx) + sum_sq(ry))) as f64
+            },
+        )
+        .sum()
 }
 
 /// Adds `weight · Σ |r − t| / n_pixels` (where `target` is finite and `mask` allows) and its gradient.
@@ -113,22 +131,33 @@ pub fn l1_loss(
     }
     let n_px = render.len() / channels;
     let norm = weight / n_px as f32;
-    // Pixels in parallel, a few thousand at a time.
-    let chunk = 4096 * channels;
-    grad.par_chunks_mut(chunk)
+    // Pixels in parallel, a few thousand at a time; a value counts where the target is finite and the mask allows
+    // its pixel (selects, so that the loop vectorises; the sums in eight lanes).
+    let px = 4096;
+    grad.par_chunks_mut(px * channels)
         .enumerate()
         .map(|(b, gs)| {
-            let mut loss = 0f64;
-            for (o, g) in gs.iter_mut().enumerate() {
-                let k = b * chunk + o;
-                if mask.is_some_and(|m| !m[k / channels]) || !target[k].is_finite() {
-                    continue;
+            let base = b * px * channels;
+            let (r, t) = (&render[base..base + gs.len()], &target[base..base + gs.len()]);
+            let mut acc = [0f32; 8];
+            let mut term = |k: usize, g: &mut f32, ok: bool| {
+                let e = if ok { r[k] - t[k] } else { 0.0 };
+                acc[k % 8] += e.abs();
+                *g += if ok { norm * e.signum() } else { 0.0 };
+            };
+            match mask {
+                None => gs.iter_mut().enumerate().for_each(|(k, g)| term(k, g, t[k].is_finite())),
+                Some(m) => {
+                    let m = &m[b * px..b * px + gs.len() / channels];
+                    for (p, (&mk, gp)) in m.iter().zip(gs.chunks_exact_mut(channels)).enumerate() {
+                        for (c, g) in gp.iter_mut().enumerate() {
+                            let k = p * channels + c;
+                            term(k, g, mk && t[k].is_finite());
+                        }
+                    }
                 }
-                let e = render[k] - target[k];
-                loss += (norm * e.abs()) as f64;
-                *g += norm * e.signum();
             }
-            loss
+            (norm * acc.iter().sum::<f32>()) as f64
         })
         .sum()
 }
