@@ -3,7 +3,7 @@
 //!
 //! - [`model`]: the map, structure-of-arrays (one contiguous array per parameter, ready to upload to a GPU).
 //! - [`render`]: projection (Eq. 9), front-to-back compositing of colour, depth and silhouette (Eq. 10–12) in
-//!   32×16 tiles with early termination, and the backward pass to every Gaussian parameter and the camera pose.
+//!   128×16 tiles with early termination, and the backward pass to every Gaussian parameter and the camera pose.
 //! - [`loss`]: the image-gradient losses (Eq. 16–17), L1 terms and the differentiable SSIM (Eq. 22).
 //! - [`frame`]: camera frames as the map sees them (rectified RGB, dense depth `D_real` projected from LiDAR points).
 //! - [`track`]: pose refinement from the odometry prior (Eq. 18, Adam on se(3)).

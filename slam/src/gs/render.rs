@@ -2,12 +2,12 @@
 //!
 //! Forward: every Gaussian is projected (Eq. 9: μ₂D = K E μ / d, r₂D = f r / d, d = (E μ)_z) to a circular splat
 //! whose footprint ends where its opacity falls below 1/255; splats are sorted by depth once and binned into
-//! 32×16-pixel tiles in that order (so each tile's list is front to back); each pixel composites colour, depth and
+//! 128×16-pixel tiles in that order (so each tile's list is front to back); each pixel composites colour, depth and
 //! silhouette (Eq. 10–12) with f = min(0.99, o·exp(−‖p − μ₂D‖² / 2r₂D²)) (shifted to fade in from 0 at the 1/255
 //! edge, see `ALPHA_K`) and stops once the transmittance drops below 1e-4 (early termination, as 3DGS).
 //!
 //! The CPU layout (why it is not the GPU's one-thread-per-pixel loop): a tile's per-pixel state lives in small
-//! padded buffers that stay in L1, and each splat of the tile's list visits only the rows of its own footprint,
+//! padded buffers that stay in L1/L2, and each splat of the tile's list visits only the rows of its own footprint,
 //! eight pixels of a row at a time as SIMD lanes (a pixel-sized splat, the usual one with r = D/f, is one vector
 //! per row). The falloff is separable, exp(−dx²/2s²)·exp(−dy²/2s²), so the `exp`s (a polynomial) are computed once
 //! per splat and tile, and a lane costs a few multiplies. The lanes are branch-free (masks as 0/1 factors),
@@ -37,10 +37,11 @@ use rayon::prelude::*;
 use super::frame::PinholeCamera;
 use super::model::{GaussianGrads, Gaussians, sigmoid};
 
-/// Tile width and height in pixels. 32 wide: a pixel-sized splat's 7-pixel footprint crosses a tile's side less
-/// often than with 16 (each crossing costs another entry and its row segments); the 7 % faster map update at
-/// 640×480 outweighs the tile buffers' growth (the backward one is just under 32 KiB, an L1's size).
-pub const TILE_W: usize = 32;
+/// Tile width and height in pixels. Wide tiles: a splat's footprint (7 to 14 pixels across) crosses a tile's side
+/// less often, and each crossing costs another entry, its falloff and its partial row segments. Measured, render +
+/// backward of a map step at 640×480: 32×16 80 ms, 64×16 74.6, 128×16 73.2, 160×16 73.6, 64×8 81.7; at 320×240:
+/// 32×16 39.5, 64×16 38.1, 128×16 37.8. The tile buffers outgrowing L1 costs less than the entries saved.
+pub const TILE_W: usize = 128;
 pub const TILE_H: usize = 16;
 /// Pixels of a row processed together (one AVX2 vector, two SSE2 ones).
 const VL: usize = 8;
