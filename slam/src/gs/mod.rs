@@ -141,7 +141,7 @@ impl MapConfig {
     /// The densification stride for images `width` pixels wide: `densify_stride`, or with 0 one seed per
     /// `width / 320` pixels each way (at least 1), so a frame seeds about as many Gaussians as a 320×240 one. On the
     /// lab sequence at 640×480 a Gaussian per pixel left the map short of converged in the per-frame iterations:
-    /// stride 2 renders the held-out views 2.3 dB better (29.1 against 26.8 dB) and maps 1.6× faster.
+    /// stride 2 renders the held-out views 2.3 dB better (29.0 against 26.7 dB) and maps 2× faster.
     pub fn stride_for(&self, width: usize) -> usize {
         if self.densify_stride == 0 { (width / 320).clamp(1, 16) } else { self.densify_stride }
     }
