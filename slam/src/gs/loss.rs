@@ -250,97 +250,61 @@ fn filter_zero(img: &[f32], w: usize, k: &[f32]) -> Vec<f32> {
     out
 }
 
-/// The SSIM map of one row and its partial derivatives with respect to μx, E[x²] and E[xy] (μx, E[x²], E[xy]
-/// independent, without dividing by A1, A2); returns the row's SSIM sum. Branch-free, so it vectorises.
+/// One pixel's SSIM from μx, μy, E[x²], E[y²], E[xy], and its partial derivatives with respect to μx, E[x²] and
+/// E[xy] (taken as independent, without dividing by A1, A2): (S, ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy]).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn ssim_row_body(
-    mx: &[f32],
-    my: &[f32],
-    sxx: &[f32],
-    syy: &[f32],
-    sxy: &[f32],
-    dm: &mut [f32],
-    dxx: &mut [f32],
-    dxy: &mut [f32],
-) -> f64 {
-    // (An inlined function rather than a closure: a closure would not take on the caller's target features.)
+fn ssim_px(ux: f32, uy: f32, sxx: f32, syy: f32, sxy: f32) -> [f32; 4] {
+    let (c1, c2) = (SSIM_C1, SSIM_C2);
+    let a1 = 2.0 * ux * uy + c1;
+    let a2 = 2.0 * (sxy - ux * uy) + c2;
+    let b1 = ux * ux + uy * uy + c1;
+    let b2 = (sxx - ux * ux) + (syy - uy * uy) + c2;
+    // Two divisions rather than five.
+    let (ib1, ib2) = (1.0 / b1, 1.0 / b2);
+    let ibb = ib1 * ib2;
+    let s = a1 * a2 * ibb;
+    [s, 2.0 * uy * (a2 - a1) * ibb - s * 2.0 * ux * (ib1 - ib2), -s * ib2, 2.0 * a1 * ibb]
+}
+
+/// The SSIM map of one row from its μx, μy, E[x²], E[y²], E[xy] (`inp`), its derivatives into `out` (as
+/// [`ssim_px`]); returns the row's SSIM sum. Branch-free, so it vectorises.
+#[inline(always)]
+fn ssim_row_body(inp: [&[f32]; 5], out: [&mut [f32]; 3]) -> f64 {
+    // A function rather than a closure: a closure would not take on the caller's target features.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn px(
-        u: usize,
-        mx: &[f32],
-        my: &[f32],
-        sxx: &[f32],
-        syy: &[f32],
-        sxy: &[f32],
-        dm: &mut [f32],
-        dxx: &mut [f32],
-        dxy: &mut [f32],
-    ) -> f32 {
-        let (c1, c2) = (SSIM_C1, SSIM_C2);
-        let (ux, uy) = (mx[u], my[u]);
-        let a1 = 2.0 * ux * uy + c1;
-        let a2 = 2.0 * (sxy[u] - ux * uy) + c2;
-        let b1 = ux * ux + uy * uy + c1;
-        let b2 = (sxx[u] - ux * ux) + (syy[u] - uy * uy) + c2;
-        // Two divisions rather than five.
-        let (ib1, ib2) = (1.0 / b1, 1.0 / b2);
-        let ibb = ib1 * ib2;
-        let s = a1 * a2 * ibb;
-        dm[u] = 2.0 * uy * (a2 - a1) * ibb - s * 2.0 * ux * (ib1 - ib2);
-        dxx[u] = -s * ib2;
-        dxy[u] = 2.0 * a1 * ibb;
+    fn px(u: usize, [mx, my, sxx, syy, sxy]: &[&[f32]; 5], [dm, dxx, dxy]: &mut [&mut [f32]; 3]) -> f32 {
+        let [s, d_mu, d_xx, d_xy] = ssim_px(mx[u], my[u], sxx[u], syy[u], sxy[u]);
+        (dm[u], dxx[u], dxy[u]) = (d_mu, d_xx, d_xy);
         s
     }
-    // Eight partial sums (one running sum would not vectorise). The slices cut to one length, so that the bounds
-    // checks go.
-    let n = dm.len();
-    let (mx, my, sxx, syy, sxy, dxx, dxy) =
-        (&mx[..n], &my[..n], &sxx[..n], &syy[..n], &sxy[..n], &mut dxx[..n], &mut dxy[..n]);
+    // The slices cut to one length, so that the bounds checks go.
+    let n = out[0].len();
+    let inp = inp.map(|v| &v[..n]);
+    let mut out = out.map(|v| &mut v[..n]);
+    // Eight partial sums (one running sum would not vectorise).
     let mut acc = [0f32; 8];
     for base in (0..n - n % 8).step_by(8) {
         for (l, a) in acc.iter_mut().enumerate() {
-            *a += px(base + l, mx, my, sxx, syy, sxy, dm, dxx, dxy);
+            *a += px(base + l, &inp, &mut out);
         }
     }
-    let tail: f32 = (n - n % 8..n).map(|u| px(u, mx, my, sxx, syy, sxy, dm, dxx, dxy)).sum();
+    let tail: f32 = (n - n % 8..n).map(|u| px(u, &inp, &mut out)).sum();
     acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-fn ssim_row_avx2(
-    mx: &[f32],
-    my: &[f32],
-    sxx: &[f32],
-    syy: &[f32],
-    sxy: &[f32],
-    dm: &mut [f32],
-    dxx: &mut [f32],
-    dxy: &mut [f32],
-) -> f64 {
-    ssim_row_body(mx, my, sxx, syy, sxy, dm, dxx, dxy)
+fn ssim_row_avx2(inp: [&[f32]; 5], out: [&mut [f32]; 3]) -> f64 {
+    ssim_row_body(inp, out)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn ssim_row(
-    mx: &[f32],
-    my: &[f32],
-    sxx: &[f32],
-    syy: &[f32],
-    sxy: &[f32],
-    dm: &mut [f32],
-    dxx: &mut [f32],
-    dxy: &mut [f32],
-) -> f64 {
+fn ssim_row(inp: [&[f32]; 5], out: [&mut [f32]; 3]) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: as above.
-        return unsafe { ssim_row_avx2(mx, my, sxx, syy, sxy, dm, dxx, dxy) };
+        return unsafe { ssim_row_avx2(inp, out) };
     }
-    ssim_row_body(mx, my, sxx, syy, sxy, dm, dxx, dxy)
+    ssim_row_body(inp, out)
 }
 
 const SSIM_C1: f32 = 1e-4;
@@ -448,7 +412,7 @@ pub fn ssim_loss_to(
                 .with_min_len(8)
                 .map(|(v, ((dm, dxx), dxy))| {
                     let r = row(v);
-                    ssim_row(&mx[r.clone()], &my[r.clone()], &sxx[r.clone()], &syy[r.clone()], &sxy[r], dm, dxx, dxy)
+                    ssim_row([mx, my, sxx, syy, sxy].map(|p| &p[r.clone()]), [dm, dxx, dxy])
                 })
                 .sum();
             if weight != 0.0 {
