@@ -116,12 +116,16 @@ fn optimise(
             loss_last = loss;
         }
         renderer.backward_into(gaussians, &mut out, &dl_c, &dl_d, &zero_s, &mut gr);
-        // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians.
-        if mc.alpha_opacity > 0.0 && n > 0 {
-            let k = mc.alpha_opacity / n as f32;
-            for (i, go) in gr.opacity_logit.iter_mut().enumerate() {
+        // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians this view renders. Over all of them, the
+        // regulariser's small but steady pull would be the only gradient of the Gaussians out of view, which Adam
+        // normalises to full-size steps: the parts of the map seen only by older frames faded to τ within a few
+        // frames and were pruned (a 24-frame lab run at 640×480 lost a quarter of its first held-out view).
+        let visible = out.visible();
+        if mc.alpha_opacity > 0.0 && visible > 0 {
+            let k = mc.alpha_opacity / visible as f32;
+            for i in out.visible_ids() {
                 let o = sigmoid(gaussians.opacity_logit[i]);
-                *go += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
+                gr.opacity_logit[i] += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
             }
         }
         let g = &mut *gaussians;
@@ -299,5 +303,49 @@ impl Mapper {
             ms_optimise,
             ms: t0.elapsed().as_secs_f64() * 1e3,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gs::PinholeCamera;
+
+    /// A textured wall 2 m in front of a camera at the origin (optical frame = world), depth on every other pixel.
+    fn wall(cam: PinholeCamera) -> Frame {
+        let n = cam.pixels();
+        let rgb = (0..n).flat_map(|i| {
+            let (u, v) = (i % cam.width, i / cam.width);
+            let c = if (u / 4 + v / 4) % 2 == 0 { 0.8 } else { 0.2 };
+            [c, 0.5, 1.0 - c]
+        });
+        let depth = (0..n).map(|i| if i % 2 == 0 { 2.0 } else { f32::NAN }).collect();
+        Frame { stamp_ns: 0, rgb: rgb.collect(), depth, camera: cam }
+    }
+
+    fn mapper_with_a_gaussian_out_of_view(cfg: &GsConfig) -> (Mapper, Frame, usize) {
+        let cam = PinholeCamera { width: 48, height: 32, fx: 40.0, fy: 40.0, cx: 23.5, cy: 15.5 };
+        let frame = wall(cam);
+        let mut m = Mapper::new(Renderer::new(cam));
+        m.update(&frame, &Isometry3::identity(), cfg);
+        // Behind the camera: no view of this update renders it.
+        m.gaussians.push([0.0, 0.0, -2.0], 0.02, 0.5, [0.5; 3]);
+        let id = m.gaussians.len() - 1;
+        (m, frame, id)
+    }
+
+    #[test]
+    fn the_opacity_regulariser_leaves_gaussians_out_of_view_alone() {
+        let cfg = GsConfig::default();
+        let (mut m, frame, id) = mapper_with_a_gaussian_out_of_view(&cfg);
+        let before = m.gaussians.opacity_logit[id];
+        for _ in 0..4 {
+            let stats = m.update(&frame, &Isometry3::identity(), &cfg);
+            assert!(stats.loss_last < stats.loss_first, "{stats:?}");
+        }
+        // Pruning keeps the order of the survivors, and the wall's Gaussians come first.
+        let last = m.gaussians.len() - 1;
+        assert_eq!(m.gaussians.means[last], [0.0, 0.0, -2.0], "the unseen Gaussian was pruned");
+        assert_eq!(m.gaussians.opacity_logit[last], before);
     }
 }
