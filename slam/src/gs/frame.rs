@@ -45,6 +45,23 @@ impl PinholeCamera {
     pub fn focal(&self) -> f32 {
         0.5 * (self.fx + self.fy)
     }
+
+    /// The same camera at half resolution, a pixel per 2×2 block (an odd last column or row is dropped): the
+    /// coarse level of the coarse-to-fine tracking and mapping. Pixel centres stay at integers, as in
+    /// [`PinholeCamera::from_intrinsics`]. A camera narrower or lower than 2 pixels is returned as it is.
+    pub fn halved(&self) -> PinholeCamera {
+        if self.width < 2 || self.height < 2 {
+            return *self;
+        }
+        PinholeCamera {
+            width: self.width / 2,
+            height: self.height / 2,
+            fx: 0.5 * self.fx,
+            fy: 0.5 * self.fy,
+            cx: 0.5 * (self.cx + 0.5) - 0.5,
+            cy: 0.5 * (self.cy + 0.5) - 0.5,
+        }
+    }
 }
 
 /// One camera frame ready for tracking and mapping.
@@ -63,6 +80,41 @@ impl Frame {
     pub fn depth_density(&self) -> f32 {
         let n = self.depth.iter().filter(|d| d.is_finite()).count();
         n as f32 / self.depth.len().max(1) as f32
+    }
+
+    /// The frame through [`PinholeCamera::halved`]: each pixel's colour is the mean of its 2×2 block, its depth the
+    /// mean of the block's measured depths (NaN where none is), so that a sparse `D_real` stays as dense as before
+    /// rather than losing the blocks with a hole.
+    pub fn halved(&self) -> Frame {
+        let camera = self.camera.halved();
+        if camera == self.camera {
+            return self.clone();
+        }
+        let (w, hw, hh) = (self.camera.width, camera.width, camera.height);
+        let mut rgb = vec![0f32; 3 * hw * hh];
+        let mut depth = vec![f32::NAN; hw * hh];
+        rgb.par_chunks_mut(3 * hw).zip(depth.par_chunks_mut(hw)).enumerate().for_each(|(y, (rgb_row, d_row))| {
+            for x in 0..hw {
+                let px = [
+                    (2 * y) * w + 2 * x,
+                    (2 * y) * w + 2 * x + 1,
+                    (2 * y + 1) * w + 2 * x,
+                    (2 * y + 1) * w + 2 * x + 1,
+                ];
+                for c in 0..3 {
+                    rgb_row[3 * x + c] = 0.25 * px.iter().map(|&i| self.rgb[3 * i + c]).sum::<f32>();
+                }
+                let (sum, n) = px
+                    .iter()
+                    .map(|&i| self.depth[i])
+                    .filter(|d| d.is_finite())
+                    .fold((0f32, 0u32), |(s, n), d| (s + d, n + 1));
+                if n > 0 {
+                    d_row[x] = sum / n as f32;
+                }
+            }
+        });
+        Frame { stamp_ns: self.stamp_ns, rgb, depth, camera }
     }
 
     /// The RGB image as 8-bit.
@@ -241,6 +293,29 @@ mod tests {
         let all = fill_all(&d, 20, 10);
         assert!(all.iter().all(|&x| x == 1.0), "{all:?}");
         assert!(fill_all(&[f32::NAN; 6], 3, 2).iter().all(|x| x.is_nan()));
+    }
+
+    #[test]
+    fn a_halved_frame_averages_its_blocks_and_sees_the_same_rays() {
+        let cam = PinholeCamera { width: 5, height: 4, fx: 10.0, fy: 12.0, cx: 2.0, cy: 1.5 };
+        let rgb: Vec<f32> = (0..5 * 4 * 3).map(|i| i as f32).collect();
+        let mut depth = vec![f32::NAN; 20];
+        depth[0] = 2.0; // block (0, 0): one depth of four
+        depth[2] = 1.0; // block (1, 0): two
+        depth[8] = 3.0;
+        let half = Frame { stamp_ns: 7, rgb, depth, camera: cam }.halved();
+        assert_eq!((half.camera.width, half.camera.height, half.stamp_ns), (2, 2, 7));
+        // Pixel (0, 0) of the half frame: pixels (0, 0), (1, 0), (0, 1), (1, 1) = 0, 1, 5, 6.
+        assert_eq!(&half.rgb[..3], &[9.0, 10.0, 11.0]);
+        assert_eq!(half.depth[0], 2.0);
+        assert_eq!(half.depth[1], 2.0);
+        assert!(half.depth[2].is_nan() && half.depth[3].is_nan());
+        // The centre of a block (x = 0.5 at full resolution) projects to the half pixel 0.
+        let c = half.camera;
+        let ray = ((0.5 - cam.cx) / cam.fx, (2.5 - cam.cy) / cam.fy);
+        assert!((c.fx * ray.0 + c.cx).abs() < 1e-6 && (c.fy * ray.1 + c.cy - 1.0).abs() < 1e-6);
+        let tiny = PinholeCamera { width: 1, height: 4, ..cam };
+        assert_eq!(tiny.halved(), tiny);
     }
 
     #[test]

@@ -5,11 +5,13 @@
 //! 2. optimise `L_map + α L_opacity + β (1 − SSIM)` (Eq. 19–23; L_map unmasked, plus L1 terms) with Adam on
 //!    every parameter, cycling over the current frame and the selected keyframes: the most recent one and the one
 //!    overlapping most with the current view (overlap: the share of the current frame's back-projected depth that
-//!    lands inside the keyframe's image);
+//!    lands inside the keyframe's image); the first `map.coarse_iterations` steps at half resolution
+//!    (where that is at least `coarse_min_width` wide);
 //! 3. prune nearly transparent (o < τ) and oversized Gaussians;
 //! 4. every n-th mapped frame becomes a keyframe;
 //! 5. after the sequence, [`Mapper::refine`] optimises over all keyframes in turn (`map.final_iterations`).
 
+use std::borrow::Cow;
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Point3};
@@ -77,53 +79,90 @@ fn map_view_loss(
     loss
 }
 
-/// Adam over every Gaussian parameter, one view per step as `schedule` says (indices into `views`); returns the
-/// first and last loss of the views flagged `true` (the current frame).
+/// One resolution level of the map optimisation: its renderer, the views' frames and SSIM target sides, the pixel
+/// gradient buffers and the last render.
+struct MapLevel<'a> {
+    renderer: Cow<'a, Renderer>,
+    frames: Vec<Cow<'a, Frame>>,
+    ssim: Vec<Option<SsimTarget>>,
+    dl_c: Vec<f32>,
+    dl_d: Vec<f32>,
+    zero_s: Vec<f32>,
+    out: RenderOutput,
+}
+
+impl<'a> MapLevel<'a> {
+    fn new(renderer: Cow<'a, Renderer>, frames: Vec<Cow<'a, Frame>>, cfg: &GsConfig) -> MapLevel<'a> {
+        let n = renderer.camera.pixels();
+        // The SSIM's target side of each view, once (the views do not change while they are optimised).
+        let ssim = frames
+            .iter()
+            .map(|f| {
+                let c = &f.camera;
+                (cfg.map.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3))
+            })
+            .collect();
+        MapLevel {
+            renderer,
+            frames,
+            ssim,
+            dl_c: vec![0.0; 3 * n],
+            dl_d: vec![0.0; n],
+            zero_s: vec![0.0; n],
+            out: RenderOutput::default(),
+        }
+    }
+}
+
+/// Adam over every Gaussian parameter, one view per step as `schedule` says (indices into `views`), the first
+/// `n_coarse` steps at half resolution; returns the first and last full-resolution loss of the views flagged `true`
+/// (the current frame).
 fn optimise(
     gaussians: &mut Gaussians,
     renderer: &Renderer,
     views: &[(&Frame, Isometry3<f64>, bool)],
     schedule: &[usize],
+    n_coarse: usize,
     cfg: &GsConfig,
 ) -> (f64, f64) {
     let mc = &cfg.map;
-    let Some((first, _, _)) = views.first() else { return (f64::NAN, f64::NAN) };
-    let n_px = first.camera.pixels();
-    let (mut dl_c, mut dl_d) = (vec![0f32; 3 * n_px], vec![0f32; n_px]);
-    let zero_s = vec![0f32; n_px];
+    if views.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n_coarse = n_coarse.min(schedule.len());
+    let mut fine = MapLevel::new(Cow::Borrowed(renderer), views.iter().map(|v| Cow::Borrowed(v.0)).collect(), cfg);
+    let mut coarse = (n_coarse > 0).then(|| {
+        MapLevel::new(Cow::Owned(renderer.halved()), views.iter().map(|v| Cow::Owned(v.0.halved())).collect(), cfg)
+    });
     let n = gaussians.len();
     let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
-    // The SSIM's target side of each view, once (the views do not change while they are optimised).
-    let ssim: Vec<Option<SsimTarget>> = views
-        .iter()
-        .map(|(f, _, _)| {
-            let c = &f.camera;
-            (mc.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3))
-        })
-        .collect();
     let mut ssim_scratch = SsimScratch::default();
-    let (mut out, mut gr) = (RenderOutput::default(), GaussianGrads::default());
-    for &k in schedule {
-        let (view, pose, is_current) = views[k];
-        renderer.render_into(gaussians, &pose, &mut out);
-        let ssim_k = ssim[k].as_ref().map(|t| (t, &mut ssim_scratch));
-        let loss = map_view_loss(&out, view, ssim_k, cfg, &mut dl_c, &mut dl_d);
-        if is_current {
+    let mut gr = GaussianGrads::default();
+    for (step, &k) in schedule.iter().enumerate() {
+        let (_, pose, is_current) = views[k];
+        let lv = match coarse.as_mut().filter(|_| step < n_coarse) {
+            Some(c) => c,
+            None => &mut fine,
+        };
+        lv.renderer.render_into(gaussians, &pose, &mut lv.out);
+        let ssim_k = lv.ssim[k].as_ref().map(|t| (t, &mut ssim_scratch));
+        let loss = map_view_loss(&lv.out, &lv.frames[k], ssim_k, cfg, &mut lv.dl_c, &mut lv.dl_d);
+        if is_current && step >= n_coarse {
             if loss_first.is_nan() {
                 loss_first = loss;
             }
             loss_last = loss;
         }
-        renderer.backward_into(gaussians, &mut out, &dl_c, &dl_d, &zero_s, &mut gr);
+        lv.renderer.backward_into(gaussians, &mut lv.out, &lv.dl_c, &lv.dl_d, &lv.zero_s, &mut gr);
         // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians this view renders. Over all of them, the
         // regulariser's small but steady pull would be the only gradient of the Gaussians out of view, which Adam
         // normalises to full-size steps: the parts of the map seen only by older frames faded to τ within a few
         // frames and were pruned (a 24-frame lab run at 640×480 lost a quarter of its first held-out view).
-        let visible = out.visible();
+        let visible = lv.out.visible();
         if mc.alpha_opacity > 0.0 && visible > 0 {
             let k = mc.alpha_opacity / visible as f32;
-            for i in out.visible_ids() {
+            for i in lv.out.visible_ids() {
                 let o = sigmoid(gaussians.opacity_logit[i]);
                 gr.opacity_logit[i] += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
             }
@@ -148,7 +187,7 @@ impl Mapper {
         let views: Vec<(&Frame, Isometry3<f64>, bool)> =
             self.keyframes.iter().map(|k| (&k.frame, k.t_camera_world, false)).collect();
         let schedule: Vec<usize> = (0..iterations).map(|it| it % views.len()).collect();
-        optimise(&mut self.gaussians, &self.renderer, &views, &schedule, cfg);
+        optimise(&mut self.gaussians, &self.renderer, &views, &schedule, 0, cfg);
         let tau = cfg.map.tau_opacity;
         let g = &self.gaussians;
         let keep: Vec<bool> = (0..g.len()).map(|i| sigmoid(g.opacity_logit[i]) >= tau).collect();
@@ -285,7 +324,8 @@ impl Mapper {
         let schedule: Vec<usize> = (0..mc.iterations)
             .map(|it| if it % 2 == 0 || kfs.is_empty() { 0 } else { 1 + (it / 2) % kfs.len() })
             .collect();
-        let (loss_first, loss_last) = optimise(&mut self.gaussians, &self.renderer, &views, &schedule, cfg);
+        let n_coarse = cfg.coarse_steps(frame.camera.width, mc.coarse_iterations, schedule.len());
+        let (loss_first, loss_last) = optimise(&mut self.gaussians, &self.renderer, &views, &schedule, n_coarse, cfg);
         let ms_optimise = t1.elapsed().as_secs_f64() * 1e3;
         let pruned = self.prune(&t_cw, mc);
         self.mapped += 1;
@@ -347,5 +387,25 @@ mod tests {
         let last = m.gaussians.len() - 1;
         assert_eq!(m.gaussians.means[last], [0.0, 0.0, -2.0], "the unseen Gaussian was pruned");
         assert_eq!(m.gaussians.opacity_logit[last], before);
+    }
+
+    #[test]
+    fn coarse_steps_map_the_frame_too() {
+        for coarse in [0, 8, 24] {
+            let mut cfg = GsConfig { coarse_min_width: 1, ..GsConfig::default() };
+            cfg.map.coarse_iterations = coarse;
+            let (mut m, frame, _) = mapper_with_a_gaussian_out_of_view(&cfg);
+            let stats = m.update(&frame, &Isometry3::identity(), &cfg);
+            if coarse == 24 {
+                // No full-resolution step: no full-resolution loss to report.
+                assert!(stats.loss_first.is_nan() && stats.loss_last.is_nan(), "{stats:?}");
+            } else {
+                assert!(stats.loss_last < stats.loss_first, "coarse {coarse}: {stats:?}");
+            }
+            let out = m.renderer.render(&m.gaussians, &Isometry3::identity());
+            let err: f32 =
+                out.color.iter().zip(&frame.rgb).map(|(a, b)| (a - b).abs()).sum::<f32>() / frame.rgb.len() as f32;
+            assert!(err < 0.1, "coarse {coarse}: mean colour error {err}");
+        }
     }
 }

@@ -54,6 +54,9 @@ pub enum GsError {
 pub struct TrackConfig {
     /// Gradient steps from the odometry prior (the paper: ≈10).
     pub iterations: usize,
+    /// How many of them run at half resolution first (coarse to fine, as dense image alignment does): a coarse
+    /// step costs about a quarter, and its wider pixels widen the basin the pose converges in.
+    pub coarse_iterations: usize,
     /// Adam step sizes on the se(3) increment: translation (m), rotation (rad).
     pub lr_translation: f64,
     pub lr_rotation: f64,
@@ -68,6 +71,7 @@ impl Default for TrackConfig {
     fn default() -> Self {
         TrackConfig {
             iterations: 10,
+            coarse_iterations: 5,
             lr_translation: 0.002,
             lr_rotation: 0.002,
             silhouette_threshold: 0.99,
@@ -83,6 +87,10 @@ impl Default for TrackConfig {
 pub struct MapConfig {
     /// Gradient steps per mapped frame, spread over the current frame and the selected keyframes.
     pub iterations: usize,
+    /// How many of them run at half resolution first (the warm-up at reduced resolution of the original 3DGS
+    /// training): the coarse steps place and colour the new Gaussians for about a quarter of the cost, and the full
+    /// resolution steps after them refine the detail.
+    pub coarse_iterations: usize,
     /// α of Eq. 23 (opacity regularisation) and β (SSIM term).
     pub alpha_opacity: f32,
     pub beta_ssim: f32,
@@ -117,6 +125,7 @@ impl Default for MapConfig {
     fn default() -> Self {
         MapConfig {
             iterations: 24,
+            coarse_iterations: 16,
             alpha_opacity: 0.01,
             beta_ssim: 0.5,
             tau_opacity: 0.005,
@@ -160,6 +169,10 @@ pub struct GsConfig {
     pub depth_radius_m: f64,
     /// Each projected LiDAR point fills a square of this many pixels a side (the local map is sparser than pixels).
     pub depth_splat_px: usize,
+    /// The half-resolution steps (`track.coarse_iterations`, `map.coarse_iterations`) run only where the half
+    /// resolution image is at least this wide: at 640×480 the coarse level has the pixels a 320×240 frame has, which
+    /// map well; at 320×240 a 160×120 level measured 1.6 dB worse held-out PSNR (lab test).
+    pub coarse_min_width: usize,
     pub track: TrackConfig,
     pub map: MapConfig,
 }
@@ -172,6 +185,7 @@ impl Default for GsConfig {
             adaptive_weight: true,
             depth_radius_m: 12.0,
             depth_splat_px: 2,
+            coarse_min_width: 320,
             track: TrackConfig::default(),
             map: MapConfig::default(),
         }
@@ -253,10 +267,24 @@ impl GsConfig {
                 return Err(bad(k, v.to_string(), "must be in 1..=16"));
             }
         }
+        for (k, coarse, all) in [
+            ("map.coarse_iterations", self.map.coarse_iterations, self.map.iterations),
+            ("track.coarse_iterations", self.track.coarse_iterations, self.track.iterations),
+        ] {
+            if coarse > all {
+                return Err(bad(k, coarse.to_string(), &format!("must not exceed the iterations ({all})")));
+            }
+        }
         if self.map.iterations > 10_000 || self.track.iterations > 10_000 || self.map.final_iterations > 100_000 {
             return Err(bad("iterations", "> 10000".into(), "too many"));
         }
         Ok(())
+    }
+
+    /// How many of `iterations` steps run at half resolution for images `width` pixels wide: the first `coarse`,
+    /// where the half-resolution image is at least `coarse_min_width` wide, else none.
+    pub fn coarse_steps(&self, width: usize, coarse: usize, iterations: usize) -> usize {
+        if width / 2 >= self.coarse_min_width.max(1) { coarse.min(iterations) } else { 0 }
     }
 
     /// λ1 and λ2 for a frame whose `D_real` has valid-pixel fraction `x`: scaled by σ(x) and 1 − σ(x) (Eq. 25)
@@ -286,6 +314,25 @@ mod tests {
         assert!(e.to_string().contains("densify_stride"), "{e}");
         let e = GsConfig::from_toml_str("[map]\nkeyframe_every = 0", p).expect_err("zero");
         assert!(e.to_string().contains("keyframe_every"), "{e}");
+        let e = GsConfig::from_toml_str("[track]\niterations = 4\ncoarse_iterations = 5", p).expect_err("more");
+        assert!(e.to_string().contains("track.coarse_iterations") && e.to_string().contains("(4)"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_config_file_holds_the_defaults() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/gs.toml");
+        assert_eq!(GsConfig::load(&p).expect("config/gs.toml loads"), GsConfig::default());
+    }
+
+    #[test]
+    fn coarse_steps_follow_the_resolution() {
+        let cfg = GsConfig::default();
+        let (t, m) = (&cfg.track, &cfg.map);
+        assert_eq!(cfg.coarse_steps(320, t.coarse_iterations, t.iterations), 0);
+        assert_eq!(cfg.coarse_steps(640, t.coarse_iterations, t.iterations), 5);
+        assert_eq!(cfg.coarse_steps(1280, m.coarse_iterations, m.iterations), 16);
+        // The no-odometry ablation tracks longer; a shorter run has fewer steps to give.
+        assert_eq!(cfg.coarse_steps(640, 5, 3), 3);
     }
 
     #[test]

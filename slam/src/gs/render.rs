@@ -555,6 +555,11 @@ impl Renderer {
         Renderer { camera, wide: true }
     }
 
+    /// The renderer of the coarse level: [`PinholeCamera::halved`], the same kernels.
+    pub fn halved(&self) -> Renderer {
+        Renderer { camera: self.camera.halved(), wide: self.wide }
+    }
+
     fn tiles(&self) -> (usize, usize) {
         (self.camera.width.div_ceil(TILE_W), self.camera.height.div_ceil(TILE_H))
     }
