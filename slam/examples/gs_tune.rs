@@ -4,7 +4,8 @@
 //!
 //! `cargo run --release -p slam --example gs_tune -- seq.bin [gs.toml] [frames] [holdout_every] [png_dir]`
 //! (priors: the truth perturbed by 2 cm and 0.6° in a random direction, as the test does; `GS_NOISE_CM`,
-//! `GS_NOISE_DEG` change it).
+//! `GS_NOISE_DEG` change it; `GS_SEED` draws other directions: a held-out view's PSNR swings with its own pose
+//! error, so compare settings over a few seeds).
 
 use std::path::Path;
 
@@ -62,7 +63,7 @@ fn main() {
     }
     let opts = PipelineOptions { holdout_every: holdout, ..Default::default() };
     let mut slam = GsSlam::new(cfg, opts, Renderer::new(camera));
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut rng = ChaCha8Rng::seed_from_u64(env("GS_SEED", 5.0) as u64);
     let err = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
         let d = a.inverse() * b;
         (d.translation.vector.norm() * 100.0, d.rotation.angle().to_degrees())
