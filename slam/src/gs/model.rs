@@ -137,6 +137,7 @@ impl Adam {
         let (b1, b2) = (0.9f32, 0.999f32);
         let c1 = 1.0 - b1.powi(self.t);
         let c2 = 1.0 - b2.powi(self.t);
+        let (lr_c1, inv_c2) = (lr / c1, 1.0 / c2);
         // A few thousand parameters a task: the map has up to millions.
         const CHUNK: usize = 8192;
         x.par_chunks_mut(CHUNK)
@@ -144,16 +145,12 @@ impl Adam {
             .zip(self.m.par_chunks_mut(CHUNK))
             .zip(self.v.par_chunks_mut(CHUNK))
             .for_each(|(((x, g), m), v)| {
-                for i in 0..x.len() {
-                    let gi = g[i];
-                    if gi == 0.0 && m[i] == 0.0 {
-                        continue;
-                    }
-                    m[i] = b1 * m[i] + (1.0 - b1) * gi;
-                    v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
-                    let mh = m[i] / c1;
-                    let vh = v[i] / c2;
-                    x[i] -= lr * mh / (vh.sqrt() + 1e-15);
+                // Branch-free, so that it vectorises: a parameter that never had a gradient has m = v = 0 and
+                // stays where it is (0 / (0 + ε) = 0), as a skip would leave it.
+                for (((x, &g), m), v) in x.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *x -= lr_c1 * *m / ((*v * inv_c2).sqrt() + 1e-15);
                 }
             });
     }
@@ -179,12 +176,14 @@ mod tests {
 
     #[test]
     fn adam_descends_a_quadratic() {
-        let mut x = vec![3.0f32, -2.0];
-        let mut a = Adam::new(2);
+        // The third parameter never has a gradient (a Gaussian out of every view): it must not move.
+        let mut x = vec![3.0f32, -2.0, 0.7];
+        let mut a = Adam::new(3);
         for _ in 0..500 {
-            let g: Vec<f32> = x.iter().map(|v| 2.0 * v).collect();
+            let g: Vec<f32> = x.iter().enumerate().map(|(i, v)| if i < 2 { 2.0 * v } else { 0.0 }).collect();
             a.step(&mut x, &g, 0.05);
         }
-        assert!(x.iter().all(|v| v.abs() < 0.05), "{x:?}");
+        assert!(x[..2].iter().all(|v| v.abs() < 0.05), "{x:?}");
+        assert_eq!(x[2], 0.7);
     }
 }
