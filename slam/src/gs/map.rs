@@ -37,7 +37,7 @@ pub struct MapStats {
     pub gaussians: usize,
     /// Keyframes optimised together with the current frame.
     pub keyframes_used: usize,
-    /// Loss of the current frame before and after.
+    /// Loss of the current frame at its first and last full-resolution step (NaN when every step is coarse).
     pub loss_first: f64,
     pub loss_last: f64,
     pub ms_densify: f64,
