@@ -19,7 +19,7 @@ use nalgebra::{Isometry3, Point3};
 use super::frame::{Frame, fill_all, fill_holes};
 use super::loss::{SsimScratch, SsimTarget, gradient_loss, l1_loss, ssim_loss_to};
 use super::model::{Adam, GaussianGrads, Gaussians, sigmoid};
-use super::render::{RenderOutput, Renderer};
+use super::render::{RenderLevel, RenderOutput, Renderer};
 use super::{GsConfig, MapConfig};
 
 /// A mapped frame kept for later optimisation.
@@ -79,21 +79,16 @@ fn map_view_loss(
     loss
 }
 
-/// One resolution level of the map optimisation: its renderer, the views' frames and SSIM target sides, the pixel
-/// gradient buffers and the last render.
+/// One resolution level of the map optimisation: its renderer and buffers, the views' frames at that resolution
+/// and their SSIM target sides.
 struct MapLevel<'a> {
-    renderer: Cow<'a, Renderer>,
+    view: RenderLevel<'a>,
     frames: Vec<Cow<'a, Frame>>,
     ssim: Vec<Option<SsimTarget>>,
-    dl_c: Vec<f32>,
-    dl_d: Vec<f32>,
-    zero_s: Vec<f32>,
-    out: RenderOutput,
 }
 
 impl<'a> MapLevel<'a> {
     fn new(renderer: Cow<'a, Renderer>, frames: Vec<Cow<'a, Frame>>, cfg: &GsConfig) -> MapLevel<'a> {
-        let n = renderer.camera.pixels();
         // The SSIM's target side of each view, once (the views do not change while they are optimised).
         let ssim = frames
             .iter()
@@ -102,15 +97,7 @@ impl<'a> MapLevel<'a> {
                 (cfg.map.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3))
             })
             .collect();
-        MapLevel {
-            renderer,
-            frames,
-            ssim,
-            dl_c: vec![0.0; 3 * n],
-            dl_d: vec![0.0; n],
-            zero_s: vec![0.0; n],
-            out: RenderOutput::default(),
-        }
+        MapLevel { view: RenderLevel::new(renderer), frames, ssim }
     }
 }
 
@@ -145,24 +132,25 @@ fn optimise(
             Some(c) => c,
             None => &mut fine,
         };
-        lv.renderer.render_into(gaussians, &pose, &mut lv.out);
+        let v = &mut lv.view;
+        v.render(gaussians, &pose);
         let ssim_k = lv.ssim[k].as_ref().map(|t| (t, &mut ssim_scratch));
-        let loss = map_view_loss(&lv.out, &lv.frames[k], ssim_k, cfg, &mut lv.dl_c, &mut lv.dl_d);
+        let loss = map_view_loss(&v.out, &lv.frames[k], ssim_k, cfg, &mut v.dl_c, &mut v.dl_d);
         if is_current && step >= n_coarse {
             if loss_first.is_nan() {
                 loss_first = loss;
             }
             loss_last = loss;
         }
-        lv.renderer.backward_into(gaussians, &mut lv.out, &lv.dl_c, &lv.dl_d, &lv.zero_s, &mut gr);
+        v.backward_into(gaussians, &mut gr);
         // α·L_opacity = α·mean|o − τ| (Eq. 20) over the Gaussians this view renders. Over all of them, the
         // regulariser's small but steady pull would be the only gradient of the Gaussians out of view, which Adam
         // normalises to full-size steps: the parts of the map seen only by older frames faded to τ within a few
         // frames and were pruned (a 24-frame lab run at 640×480 lost a quarter of its first held-out view).
-        let visible = lv.out.visible();
+        let visible = v.out.visible();
         if mc.alpha_opacity > 0.0 && visible > 0 {
             let k = mc.alpha_opacity / visible as f32;
-            for i in lv.out.visible_ids() {
+            for i in v.out.visible_ids() {
                 let o = sigmoid(gaussians.opacity_logit[i]);
                 gr.opacity_logit[i] += k * (o - mc.tau_opacity).signum() * o * (1.0 - o);
             }

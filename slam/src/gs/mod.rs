@@ -55,7 +55,8 @@ pub struct TrackConfig {
     /// Gradient steps from the odometry prior (the paper: ≈10).
     pub iterations: usize,
     /// How many of them run at half resolution first (coarse to fine, as dense image alignment does): a coarse
-    /// step costs about a quarter, and its wider pixels widen the basin the pose converges in.
+    /// step costs about half a full one (the per-Gaussian work does not shrink with the pixels), and its wider
+    /// pixels widen the basin the pose converges in.
     pub coarse_iterations: usize,
     /// Adam step sizes on the se(3) increment: translation (m), rotation (rad).
     pub lr_translation: f64,
@@ -88,7 +89,7 @@ pub struct MapConfig {
     /// Gradient steps per mapped frame, spread over the current frame and the selected keyframes.
     pub iterations: usize,
     /// How many of them run at half resolution first (the warm-up at reduced resolution of the original 3DGS
-    /// training): the coarse steps place and colour the new Gaussians for about a quarter of the cost, and the full
+    /// training): the coarse steps place and colour the new Gaussians for about half the cost, and the full
     /// resolution steps after them refine the detail.
     pub coarse_iterations: usize,
     /// α of Eq. 23 (opacity regularisation) and β (SSIM term).

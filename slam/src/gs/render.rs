@@ -31,6 +31,8 @@
 // The lane loops index several arrays in lockstep by lane: explicit indices keep them vectorisable and readable.
 #![allow(clippy::needless_range_loop)]
 
+use std::borrow::Cow;
+
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
@@ -903,6 +905,45 @@ impl Renderer {
         grads.opacity_logit.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or(0.0, |p| p.2));
         grads.colors.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or([0.0; 3], |p| p.3));
         pose
+    }
+}
+
+/// A renderer with what a tracking or mapping loop renders and differentiates into: the last render and the
+/// per-pixel loss gradients (colour, depth; the silhouette's stays zero, as no loss here has one). One per
+/// resolution level of the coarse-to-fine loops.
+pub(crate) struct RenderLevel<'a> {
+    pub renderer: Cow<'a, Renderer>,
+    pub out: RenderOutput,
+    pub dl_c: Vec<f32>,
+    pub dl_d: Vec<f32>,
+    zero_s: Vec<f32>,
+}
+
+impl<'a> RenderLevel<'a> {
+    pub fn new(renderer: Cow<'a, Renderer>) -> RenderLevel<'a> {
+        let n = renderer.camera.pixels();
+        RenderLevel {
+            renderer,
+            out: RenderOutput::default(),
+            dl_c: vec![0.0; 3 * n],
+            dl_d: vec![0.0; n],
+            zero_s: vec![0.0; n],
+        }
+    }
+
+    /// Renders `g` at `t_camera_world` into `out`.
+    pub fn render(&mut self, g: &Gaussians, t_camera_world: &Isometry3<f64>) {
+        self.renderer.render_into(g, t_camera_world, &mut self.out);
+    }
+
+    /// [`Renderer::backward_into`] of the last render with the gradients in `dl_c`, `dl_d`.
+    pub fn backward_into(&mut self, g: &Gaussians, grads: &mut GaussianGrads) -> PoseGrad {
+        self.renderer.backward_into(g, &mut self.out, &self.dl_c, &self.dl_d, &self.zero_s, grads)
+    }
+
+    /// [`Renderer::backward_pose`] of the last render with the gradients in `dl_c`, `dl_d`.
+    pub fn backward_pose(&mut self) -> PoseGrad {
+        self.renderer.backward_pose(&mut self.out, &self.dl_c, &self.dl_d, &self.zero_s)
     }
 }
 

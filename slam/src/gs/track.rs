@@ -13,7 +13,7 @@ use nalgebra::Isometry3;
 use super::frame::Frame;
 use super::loss::{gradient_loss, l1_loss};
 use super::model::Gaussians;
-use super::render::{PoseGrad, RenderOutput, Renderer, perturb};
+use super::render::{RenderLevel, RenderOutput, Renderer, perturb};
 use super::{GsConfig, TrackConfig};
 
 /// What tracking found.
@@ -50,44 +50,25 @@ pub(crate) fn tracking_loss(
     (loss, n_mask)
 }
 
-/// One resolution level of the tracking: its renderer and frame, the pixel gradient buffers, the last render.
+/// One resolution level of the tracking: its renderer and buffers, and the frame at that resolution.
 struct Level<'a> {
-    renderer: Cow<'a, Renderer>,
+    view: RenderLevel<'a>,
     frame: Cow<'a, Frame>,
-    dl_c: Vec<f32>,
-    dl_d: Vec<f32>,
-    zero_s: Vec<f32>,
-    out: RenderOutput,
 }
 
-impl<'a> Level<'a> {
-    fn new(renderer: Cow<'a, Renderer>, frame: Cow<'a, Frame>) -> Level<'a> {
-        let n = frame.camera.pixels();
-        Level {
-            renderer,
-            frame,
-            dl_c: vec![0.0; 3 * n],
-            dl_d: vec![0.0; n],
-            zero_s: vec![0.0; n],
-            out: Default::default(),
-        }
-    }
-
-    /// Renders `g` at `t_cw`: the loss and the masked pixels; the pixel gradients are kept for [`Level::pose_grad`].
+impl Level<'_> {
+    /// Renders `g` at `t_cw`: the loss and the masked pixels; the pixel gradients are kept for the backward pass.
     fn evaluate(&mut self, g: &Gaussians, t_cw: &Isometry3<f64>, cfg: &GsConfig) -> (f64, usize) {
-        self.renderer.render_into(g, t_cw, &mut self.out);
-        tracking_loss(&self.out, &self.frame, cfg, &cfg.track, &mut self.dl_c, &mut self.dl_d)
-    }
-
-    /// The loss gradient with respect to the pose of the last render.
-    fn pose_grad(&mut self) -> PoseGrad {
-        self.renderer.backward_pose(&mut self.out, &self.dl_c, &self.dl_d, &self.zero_s)
+        let v = &mut self.view;
+        v.render(g, t_cw);
+        tracking_loss(&v.out, &self.frame, cfg, &cfg.track, &mut v.dl_c, &mut v.dl_d)
     }
 }
 
 /// Refines `prior_t_world_camera` against `frame` in the map `g` with `iterations` Adam steps (`tc.iterations` is
 /// the usual value; the no-odometry ablation passes more), the first `tc.coarse_iterations` of them at half
-/// resolution where the frame is wide enough ([`GsConfig::coarse_steps`]). The losses compared, and reported, are the full-resolution ones.
+/// resolution where the frame is wide enough ([`GsConfig::coarse_steps`]). The losses compared, and reported,
+/// are the full-resolution ones.
 pub fn track(
     renderer: &Renderer,
     g: &Gaussians,
@@ -99,33 +80,32 @@ pub fn track(
     let t0 = Instant::now();
     let tc = &cfg.track;
     let n_coarse = cfg.coarse_steps(frame.camera.width, tc.coarse_iterations, iterations);
-    let mut fine = Level::new(Cow::Borrowed(renderer), Cow::Borrowed(frame));
-    let mut coarse = (n_coarse > 0).then(|| Level::new(Cow::Owned(renderer.halved()), Cow::Owned(frame.halved())));
+    let mut fine = Level { view: RenderLevel::new(Cow::Borrowed(renderer)), frame: Cow::Borrowed(frame) };
+    let mut coarse = (n_coarse > 0)
+        .then(|| Level { view: RenderLevel::new(Cow::Owned(renderer.halved())), frame: Cow::Owned(frame.halved()) });
     let mut t_cw = prior_t_world_camera.inverse();
     let (first_loss, masked) = fine.evaluate(g, &t_cw, cfg);
     let (mut best, mut best_loss) = (t_cw, first_loss);
     let (mut m, mut v) = ([0f64; 6], [0f64; 6]);
     let lr = [tc.lr_translation, tc.lr_translation, tc.lr_translation, tc.lr_rotation, tc.lr_rotation, tc.lr_rotation];
-    // Whether `fine` holds the render at `t_cw` (the prior's, until a step is taken).
-    let mut fine_current = true;
-    for it in 0..iterations {
-        if masked == 0 {
+    for it in 0..=iterations {
+        // Every full-resolution pose after the prior (whose render `fine` holds) is scored: the fine steps' and,
+        // after the last step, the final one.
+        if it > 0 && (it >= n_coarse || it == iterations) {
+            let (loss, _) = fine.evaluate(g, &t_cw, cfg);
+            if loss < best_loss {
+                (best_loss, best) = (loss, t_cw);
+            }
+        }
+        if it == iterations || masked == 0 {
             break;
         }
         let gp = match coarse.as_mut().filter(|_| it < n_coarse) {
             Some(c) => {
                 c.evaluate(g, &t_cw, cfg);
-                c.pose_grad()
+                c.view.backward_pose()
             }
-            None => {
-                if !fine_current {
-                    let (loss, _) = fine.evaluate(g, &t_cw, cfg);
-                    if loss < best_loss {
-                        (best_loss, best) = (loss, t_cw);
-                    }
-                }
-                fine.pose_grad()
-            }
+            None => fine.view.backward_pose(),
         };
         let k = (it + 1) as i32;
         let mut step = [0f64; 6];
@@ -137,16 +117,6 @@ pub fn track(
             step[j] = -lr[j] * mh / (vh.sqrt() + 1e-12);
         }
         t_cw = perturb(&t_cw, &step);
-        fine_current = false;
-    }
-    if !fine_current {
-        let (loss, _) = fine.evaluate(g, &t_cw, cfg);
-        if loss < best_loss {
-            (best_loss, best) = (loss, t_cw);
-        }
-    }
-    if !best_loss.is_finite() {
-        best_loss = first_loss;
     }
     TrackResult {
         t_world_camera: best.inverse(),
