@@ -162,30 +162,52 @@ pub fn l1_loss(
         .sum()
 }
 
-/// One row of the horizontal pass: `row = Σ_j k_j · pad[j..j + w]` (`pad`: the row with `k.len() / 2` zeros each
-/// side). Written as one multiply-add over the row per tap, which vectorises.
+/// Pixels of a row filtered together: their sums stay in registers over the taps (a tap-by-tap pass over the
+/// whole row loaded and stored the row once a tap, which bound the filter by its stores), and enough independent
+/// sums to hide the multiply-add latency.
+const BLOCK: usize = 32;
+
+/// `out[u] = Σ_j k_j · src(j)[u]` over `out`'s length, the taps in order (so the sums are the same, bit for bit, as
+/// a tap-by-tap pass). `src(j)` is the j-th tap's source, at least as long as `out`.
 #[inline(always)]
-fn hpass_body<const FMA: bool>(pad: &[f32], k: &[f32], row: &mut [f32]) {
-    let w = row.len();
-    row.fill(0.0);
-    for (j, &kj) in k.iter().enumerate() {
-        for (o, s) in row.iter_mut().zip(&pad[j..j + w]) {
-            *o = madd::<FMA>(kj, *s, *o);
+fn taps_into<'a, const FMA: bool>(k: &[f32], src: impl Fn(usize) -> &'a [f32], out: &mut [f32]) {
+    let n = out.len();
+    let mut base = 0;
+    while base + BLOCK <= n {
+        let mut acc = [0f32; BLOCK];
+        for (j, &kj) in k.iter().enumerate() {
+            let s: &[f32; BLOCK] = src(j)[base..base + BLOCK].try_into().expect("a block");
+            for l in 0..BLOCK {
+                acc[l] = madd::<FMA>(kj, s[l], acc[l]);
+            }
         }
+        out[base..base + BLOCK].copy_from_slice(&acc);
+        base += BLOCK;
+    }
+    for (u, o) in out.iter_mut().enumerate().skip(base) {
+        let mut acc = 0f32;
+        for (j, &kj) in k.iter().enumerate() {
+            acc = madd::<FMA>(kj, src(j)[u], acc);
+        }
+        *o = acc;
     }
 }
 
-/// One row `v` of the vertical pass over the horizontally filtered `tmp` (zero rows outside the image).
+/// One row of the horizontal pass: `row = Σ_j k_j · pad[j..j + w]` (`pad`: the row with `k.len() / 2` zeros each
+/// side).
+#[inline(always)]
+fn hpass_body<const FMA: bool>(pad: &[f32], k: &[f32], row: &mut [f32]) {
+    let w = row.len();
+    taps_into::<FMA>(k, |j| &pad[j..j + w], row);
+}
+
+/// One row `v` of the vertical pass over the horizontally filtered `tmp` (zero rows outside the image: those taps
+/// are left out).
 #[inline(always)]
 fn vpass_body<const FMA: bool>(tmp: &[f32], h: usize, k: &[f32], v: usize, row: &mut [f32]) {
     let (w, r) = (row.len(), k.len() / 2);
-    row.fill(0.0);
-    for y in v.saturating_sub(r)..=(v + r).min(h - 1) {
-        let kv = k[y + r - v];
-        for (o, s) in row.iter_mut().zip(&tmp[y * w..(y + 1) * w]) {
-            *o = madd::<FMA>(kv, *s, *o);
-        }
-    }
+    let (y0, y1) = (v.saturating_sub(r), (v + r).min(h - 1));
+    taps_into::<FMA>(&k[y0 + r - v..=y1 + r - v], |j| &tmp[(y0 + j) * w..(y0 + j + 1) * w], row);
 }
 
 #[cfg(target_arch = "x86_64")]
