@@ -37,7 +37,7 @@ use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
 use super::frame::PinholeCamera;
-use super::model::{GaussianGrads, Gaussians, sigmoid};
+use super::model::{GaussianGrads, Gaussians};
 
 /// Tile width and height in pixels. Wide tiles: a splat's footprint (7 to 14 pixels across) crosses a tile's side
 /// less often, and each crossing costs another entry, its falloff and its partial row segments. Measured, render +
@@ -77,6 +77,20 @@ pub fn fast_exp(x: f32) -> f32 {
     let p = 1.0 + f * (1.0 + f * (0.5 + f * (1.0 / 6.0 + f * (1.0 / 24.0 + f * (1.0 / 120.0 + f * (1.0 / 720.0))))));
     // Wrapping ops: no overflow checks (test profile) in the lane loops, which would stop them vectorising.
     f32::from_bits((ni.wrapping_add(127) as u32).wrapping_shl(23)) * p
+}
+
+/// ln x for x > 0 (finite): x = 2^e·m with m in [√½, √2), ln m = 2 atanh((m − 1)/(m + 1)) by its series to z⁹
+/// (relative error < 1e-7). As `fast_exp`, branch-free arithmetic that vectorises, where libm's `logf` is a call.
+#[inline(always)]
+pub fn fast_ln(x: f32) -> f32 {
+    let bits = x.to_bits() as i32;
+    // Exponent of x relative to √½: m = x / 2^e lands in [√½, √2).
+    let e = (bits.wrapping_sub(0x3f35_04f3)) >> 23;
+    let m = f32::from_bits((bits.wrapping_sub(e.wrapping_shl(23))) as u32);
+    let z = (m - 1.0) / (m + 1.0);
+    let z2 = z * z;
+    let p = 2.0 * z * (1.0 + z2 * (1.0 / 3.0 + z2 * (1.0 / 5.0 + z2 * (1.0 / 7.0 + z2 * (1.0 / 9.0)))));
+    e as f32 * std::f32::consts::LN_2 + p
 }
 
 /// `a·b + c`, fused where the caller runs with FMA (a plain `mul_add` would be a library call without it).
@@ -495,8 +509,6 @@ struct Scratch {
     /// Per tile entry, then per splat: ∂L/∂(u, v, s, opacity, r, g, b, depth).
     entry_grads: Vec<[f32; 8]>,
     splat_grads: Vec<[f32; 8]>,
-    /// Per splat: ∂L/∂(mean, log radius, opacity logit, colour).
-    chained: Vec<([f32; 3], f32, f32, [f32; 3])>,
     /// Map index → splat index (`u32::MAX`: not drawn).
     inv: Vec<u32>,
 }
@@ -566,54 +578,53 @@ impl Renderer {
         (self.camera.width.div_ceil(TILE_W), self.camera.height.div_ceil(TILE_H))
     }
 
-    /// Projects every Gaussian into `raw` (`None` where it is not drawn). An indexed map, so that rayon writes
-    /// straight into `raw`'s reused capacity (a `filter_map` collect goes through per-thread lists).
-    fn project(&self, g: &Gaussians, rot: &Matrix3<f32>, tr: &Vector3<f32>, raw: &mut Vec<Option<Splat>>) {
+    /// Gaussian `i` projected (Eq. 9), `None` where it is not drawn: behind the near plane, transparent, or off
+    /// the image.
+    #[inline(always)]
+    fn splat_of(&self, g: &Gaussians, rot: &Matrix3<f32>, tr: &Vector3<f32>, i: usize) -> Option<Splat> {
         let c = &self.camera;
         let (w, h) = (c.width as f32, c.height as f32);
-        raw.clear();
-        raw.par_extend((0..g.len()).into_par_iter().with_min_len(4096).map(|i| {
-            let m = g.means[i];
-            let pc = rot * Vector3::new(m[0], m[1], m[2]) + tr;
-            if pc.z < NEAR_M || !pc.z.is_finite() {
-                return None;
-            }
-            let opacity = sigmoid(g.opacity_logit[i]);
-            if opacity < ALPHA_MIN {
-                return None;
-            }
-            let inv_z = 1.0 / pc.z;
-            let u = c.fx * pc.x * inv_z + c.cx;
-            let v = c.fy * pc.y * inv_z + c.cy;
-            let s = (c.fx * g.log_radius[i].exp() * inv_z).max(1e-4);
-            // Where o·exp(−d²/2s²) reaches 1/255: nothing beyond it is composited.
-            let extent = s * (2.0 * (opacity / ALPHA_MIN).ln()).sqrt();
-            if u + extent < -0.5 || v + extent < -0.5 || u - extent > w - 0.5 || v - extent > h - 0.5 {
-                return None;
-            }
-            Some(Splat {
-                u,
-                v,
-                s,
-                inv_2s2: 0.5 / (s * s),
-                ext: extent,
-                depth: pc.z,
-                opacity,
-                color: g.colors[i],
-                pc: [pc.x, pc.y, pc.z],
-                id: i as u32,
-            })
-        }));
+        let m = g.means[i];
+        let pc = rot * Vector3::new(m[0], m[1], m[2]) + tr;
+        if pc.z < NEAR_M || !pc.z.is_finite() {
+            return None;
+        }
+        let opacity = 1.0 / (1.0 + fast_exp((-g.opacity_logit[i]).min(80.0)));
+        if opacity < ALPHA_MIN {
+            return None;
+        }
+        let inv_z = 1.0 / pc.z;
+        let u = c.fx * pc.x * inv_z + c.cx;
+        let v = c.fy * pc.y * inv_z + c.cy;
+        let s = (c.fx * fast_exp(g.log_radius[i].min(80.0)) * inv_z).max(1e-4);
+        // Where o·exp(−d²/2s²) reaches 1/255: nothing beyond it is composited.
+        let extent = s * (2.0 * fast_ln(opacity / ALPHA_MIN)).sqrt();
+        if u + extent < -0.5 || v + extent < -0.5 || u - extent > w - 0.5 || v - extent > h - 0.5 {
+            return None;
+        }
+        Some(Splat {
+            u,
+            v,
+            s,
+            inv_2s2: 0.5 / (s * s),
+            ext: extent,
+            depth: pc.z,
+            opacity,
+            color: g.colors[i],
+            pc: [pc.x, pc.y, pc.z],
+            id: i as u32,
+        })
     }
 
     fn tile_range(&self, sp: &Splat) -> [u32; 4] {
         let (tw, th) = self.tiles();
         let extent = sp.ext + 1e-3;
         let clampi = |x: f32, hi: usize| (x.max(0.0) as usize).min(hi) as u32;
-        let x0 = clampi(((sp.u - extent + 0.5) / TILE_W as f32).floor(), tw - 1);
-        let x1 = clampi(((sp.u + extent + 0.5) / TILE_W as f32).floor(), tw - 1);
-        let y0 = clampi(((sp.v - extent + 0.5) / TILE_H as f32).floor(), th - 1);
-        let y1 = clampi(((sp.v + extent + 0.5) / TILE_H as f32).floor(), th - 1);
+        // Truncation after the clamp at 0 is the floor (a `floor` call on the baseline target, without SSE4.1).
+        let x0 = clampi((sp.u - extent + 0.5) / TILE_W as f32, tw - 1);
+        let x1 = clampi((sp.u + extent + 0.5) / TILE_W as f32, tw - 1);
+        let y0 = clampi((sp.v - extent + 0.5) / TILE_H as f32, th - 1);
+        let y1 = clampi((sp.v + extent + 0.5) / TILE_H as f32, th - 1);
         [x0, x1, y0, y1]
     }
 
@@ -631,8 +642,10 @@ impl Renderer {
         let rot: Matrix3<f32> = t_camera_world.rotation.to_rotation_matrix().matrix().cast();
         let tr: Vector3<f32> = t_camera_world.translation.vector.cast();
         let RenderOutput { splats, lites, offsets, entries, scratch: sc, .. } = out;
-        self.project(g, &rot, &tr, &mut sc.raw);
-
+        // An indexed map, so that rayon writes straight into `raw`'s reused capacity (a `filter_map` collect goes
+        // through per-thread lists).
+        sc.raw.clear();
+        sc.raw.par_extend((0..g.len()).into_par_iter().with_min_len(4096).map(|i| self.splat_of(g, &rot, &tr, i)));
         // Sort the splats themselves by depth (keys: positive f32 bits order as the values, then the index for a
         // stable order), then bin into tiles (counting sort) in that order: each tile's list comes out front to back
         // and reads the splats in increasing address order.
@@ -872,39 +885,43 @@ impl Renderer {
         let c = &self.camera;
         let rt = out.rot.transpose();
         let RenderOutput { splats, scratch: sc, .. } = out;
-        sc.chained.resize(splats.len(), Default::default());
-        let pose = sc
-            .chained
-            .par_iter_mut()
-            .zip(splats.par_iter())
-            .zip(sc.splat_grads.par_iter())
-            .with_min_len(1024)
-            .map(|((slot, sp), e)| {
-                let (gpc, g_logr) = splat_chain(c, sp, e);
-                let gm = rt * gpc;
-                let g_logit = e[3] * sp.opacity * (1.0 - sp.opacity);
-                *slot = ([gm.x, gm.y, gm.z], g_logr, g_logit, [e[4], e[5], e[6]]);
-                pose_of(&gpc, &sp.pc)
-            })
-            .reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]));
-        // Each Gaussian gathers from its splat (if it has one), in parallel.
         sc.inv.clear();
         sc.inv.resize(g.len(), u32::MAX);
         for (k, sp) in splats.iter().enumerate() {
             sc.inv[sp.id as usize] = k as u32;
         }
-        let (inv, per) = (&sc.inv, &sc.chained);
-        let pick = |i: usize| per.get(inv[i] as usize);
         let n = g.len();
         grads.means.resize(n, [0.0; 3]);
         grads.log_radius.resize(n, 0.0);
         grads.opacity_logit.resize(n, 0.0);
         grads.colors.resize(n, [0.0; 3]);
-        grads.means.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or([0.0; 3], |p| p.0));
-        grads.log_radius.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or(0.0, |p| p.1));
-        grads.opacity_logit.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or(0.0, |p| p.2));
-        grads.colors.par_iter_mut().enumerate().for_each(|(i, v)| *v = pick(i).map_or([0.0; 3], |p| p.3));
-        pose
+        let (inv, sg, splats) = (&sc.inv, &sc.splat_grads, &*splats);
+        // One pass over the map in order, in parallel: each Gaussian chains its splat's gradient (if it has one)
+        // and writes all its parameters' gradients (separate per-parameter gathers through a per-splat array
+        // cost twice the memory traffic).
+        grads
+            .means
+            .par_iter_mut()
+            .zip(grads.log_radius.par_iter_mut())
+            .zip(grads.opacity_logit.par_iter_mut())
+            .zip(grads.colors.par_iter_mut())
+            .enumerate()
+            .with_min_len(4096)
+            .map(|(i, (((gm, gr), go), gc))| {
+                let Some(k) = Some(inv[i] as usize).filter(|&k| k < splats.len()) else {
+                    (*gm, *gr, *go, *gc) = ([0.0; 3], 0.0, 0.0, [0.0; 3]);
+                    return [0f64; 6];
+                };
+                let (sp, e) = (&splats[k], &sg[k]);
+                let (gpc, g_logr) = splat_chain(c, sp, e);
+                let m = rt * gpc;
+                *gm = [m.x, m.y, m.z];
+                *gr = g_logr;
+                *go = e[3] * sp.opacity * (1.0 - sp.opacity);
+                *gc = [e[4], e[5], e[6]];
+                pose_of(&gpc, &sp.pc)
+            })
+            .reduce(|| [0f64; 6], |a, b| std::array::from_fn(|k| a[k] + b[k]))
     }
 }
 
@@ -1120,6 +1137,15 @@ mod tests {
         close(&ga.flat(), &gb.flat(), "gradient");
         for k in 0..6 {
             assert!((pa[k] - pb[k]).abs() <= 1e-4 * (1.0 + pb[k].abs()), "pose {k}: {} vs {}", pa[k], pb[k]);
+        }
+    }
+
+    #[test]
+    fn fast_ln_is_accurate() {
+        for k in 0..20000 {
+            let x = 1e-6f32 * 1.0013f32.powi(k);
+            let (a, b) = (fast_ln(x), (x as f64).ln());
+            assert!((a as f64 - b).abs() < 2e-7 * (1.0 + b.abs()), "{x}: {a} vs {b}");
         }
     }
 
