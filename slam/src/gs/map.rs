@@ -40,6 +40,8 @@ pub struct MapStats {
     /// Loss of the current frame at its first and last full-resolution step (NaN when every step is coarse).
     pub loss_first: f64,
     pub loss_last: f64,
+    /// Steps that ran at half resolution (of `map.iterations`).
+    pub coarse_steps: usize,
     pub ms_densify: f64,
     pub ms_optimise: f64,
     pub ms: f64,
@@ -102,8 +104,9 @@ impl<'a> MapLevel<'a> {
 }
 
 /// Adam over every Gaussian parameter, one view per step as `schedule` says (indices into `views`), the first
-/// `n_coarse` steps at half resolution; returns the first and last full-resolution loss of the views flagged `true`
-/// (the current frame).
+/// `n_coarse` steps at half resolution, and with `map.coarse_keyframes` the steps on the views not flagged `true`
+/// (the current frame's) too; returns the first and last full-resolution loss of the current frame and how many steps
+/// ran at half resolution.
 fn optimise(
     gaussians: &mut Gaussians,
     renderer: &Renderer,
@@ -111,10 +114,10 @@ fn optimise(
     schedule: &[usize],
     n_coarse: usize,
     cfg: &GsConfig,
-) -> (f64, f64) {
+) -> (f64, f64, usize) {
     let mc = &cfg.map;
     if views.is_empty() {
-        return (f64::NAN, f64::NAN);
+        return (f64::NAN, f64::NAN, 0);
     }
     let n_coarse = n_coarse.min(schedule.len());
     let mut fine = MapLevel::new(Cow::Borrowed(renderer), views.iter().map(|v| Cow::Borrowed(v.0)).collect(), cfg);
@@ -126,17 +129,22 @@ fn optimise(
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
     let mut ssim_scratch = SsimScratch::default();
     let mut gr = GaussianGrads::default();
+    let mut n_coarse_run = 0;
     for (step, &k) in schedule.iter().enumerate() {
         let (_, pose, is_current) = views[k];
-        let lv = match coarse.as_mut().filter(|_| step < n_coarse) {
-            Some(c) => c,
+        let coarse_step = step < n_coarse || (mc.coarse_keyframes && !is_current);
+        let lv = match coarse.as_mut().filter(|_| coarse_step) {
+            Some(c) => {
+                n_coarse_run += 1;
+                c
+            }
             None => &mut fine,
         };
         let v = &mut lv.view;
         v.render(gaussians, &pose);
         let ssim_k = lv.ssim[k].as_ref().map(|t| (t, &mut ssim_scratch));
         let loss = map_view_loss(&v.out, &lv.frames[k], ssim_k, cfg, &mut v.dl_c, &mut v.dl_d);
-        if is_current && step >= n_coarse {
+        if is_current && !coarse_step {
             if loss_first.is_nan() {
                 loss_first = loss;
             }
@@ -161,7 +169,7 @@ fn optimise(
         a_op.step(&mut g.opacity_logit, &gr.opacity_logit, mc.lr_opacity);
         a_col.step(g.colors.as_flattened_mut(), gr.colors.as_flattened(), mc.lr_colors);
     }
-    (loss_first, loss_last)
+    (loss_first, loss_last, n_coarse_run)
 }
 
 impl Mapper {
@@ -313,7 +321,8 @@ impl Mapper {
             .map(|it| if it % 2 == 0 || kfs.is_empty() { 0 } else { 1 + (it / 2) % kfs.len() })
             .collect();
         let n_coarse = cfg.coarse_steps(frame.camera.width, mc.coarse_iterations, schedule.len());
-        let (loss_first, loss_last) = optimise(&mut self.gaussians, &self.renderer, &views, &schedule, n_coarse, cfg);
+        let (loss_first, loss_last, coarse_steps) =
+            optimise(&mut self.gaussians, &self.renderer, &views, &schedule, n_coarse, cfg);
         let ms_optimise = t1.elapsed().as_secs_f64() * 1e3;
         let pruned = self.prune(&t_cw, mc);
         self.mapped += 1;
@@ -327,6 +336,7 @@ impl Mapper {
             keyframes_used: kfs.len(),
             loss_first,
             loss_last,
+            coarse_steps,
             ms_densify,
             ms_optimise,
             ms: t0.elapsed().as_secs_f64() * 1e3,
@@ -375,6 +385,21 @@ mod tests {
         let last = m.gaussians.len() - 1;
         assert_eq!(m.gaussians.means[last], [0.0, 0.0, -2.0], "the unseen Gaussian was pruned");
         assert_eq!(m.gaussians.opacity_logit[last], before);
+    }
+
+    #[test]
+    fn keyframe_steps_run_coarse_where_the_coarse_level_runs() {
+        for (coarse_keyframes, width, expected) in [(true, 1, 8 + 8), (false, 1, 8), (true, 1000, 0)] {
+            let mut cfg = GsConfig { coarse_min_width: width, ..GsConfig::default() };
+            cfg.map.coarse_iterations = 8;
+            cfg.map.coarse_keyframes = coarse_keyframes;
+            let (mut m, frame, _) = mapper_with_a_gaussian_out_of_view(&cfg);
+            assert_eq!(m.keyframes.len(), 1);
+            // 24 steps, the keyframe's on the odd ones: 8 of them after the first 8 coarse steps.
+            let stats = m.update(&frame, &Isometry3::identity(), &cfg);
+            assert_eq!((stats.keyframes_used, stats.coarse_steps), (1, expected), "{coarse_keyframes} {width}");
+            assert!(stats.loss_last < stats.loss_first, "{stats:?}");
+        }
     }
 
     #[test]

@@ -92,6 +92,9 @@ pub struct MapConfig {
     /// training): the coarse steps place and colour the new Gaussians for about half the cost, and the full
     /// resolution steps after them refine the detail.
     pub coarse_iterations: usize,
+    /// The keyframes' steps all run at half resolution where the coarse level runs: each keyframe had its
+    /// full-resolution steps as the current frame, and the later steps on it keep the map consistent with it.
+    pub coarse_keyframes: bool,
     /// α of Eq. 23 (opacity regularisation) and β (SSIM term).
     pub alpha_opacity: f32,
     pub beta_ssim: f32,
@@ -127,6 +130,7 @@ impl Default for MapConfig {
         MapConfig {
             iterations: 24,
             coarse_iterations: 16,
+            coarse_keyframes: true,
             alpha_opacity: 0.01,
             beta_ssim: 0.5,
             tau_opacity: 0.005,
