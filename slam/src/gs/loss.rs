@@ -26,19 +26,37 @@ fn sum_sq(x: &[f32]) -> f32 {
     chunks.remainder().iter().map(|v| v * v).sum::<f32>() + acc.iter().sum::<f32>()
 }
 
-/// Which values of row `v` count: the target is finite and the mask (if any) allows the pixel.
-fn valid_row(target: &[f32], mask: Option<&[bool]>, w: usize, ch: usize, v: usize, out: &mut [bool]) {
-    let t = &target[v * w * ch..(v + 1) * w * ch];
+/// Row `v`'s residual `d = render − target`, NaN where the value does not count (the target is not finite, or the
+/// mask forbids the pixel): a difference of residuals is then finite exactly where both ends count, and no
+/// separate validity rows are needed (which kept the row buffers in L1). `CH`: the channels (interleaved).
+fn residual_row<const CH: usize>(
+    render: &[f32],
+    target: &[f32],
+    mask: Option<&[bool]>,
+    w: usize,
+    v: usize,
+    d: &mut [f32],
+) {
+    let rl = w * CH;
+    let (r, t) = (&render[v * rl..(v + 1) * rl], &target[v * rl..(v + 1) * rl]);
     match mask {
-        None => out.iter_mut().zip(t).for_each(|(o, t)| *o = t.is_finite()),
-        Some(m) => {
-            for (u, &mk) in m[v * w..(v + 1) * w].iter().enumerate() {
-                for c in 0..ch {
-                    out[u * ch + c] = mk && t[u * ch + c].is_finite();
+        // A non-finite target makes the difference NaN by itself.
+        None => d.iter_mut().zip(r.iter().zip(t)).for_each(|(d, (r, t))| *d = r - t),
+        Some(mk) => {
+            for (u, &mu) in mk[v * w..(v + 1) * w].iter().enumerate() {
+                for c in 0..CH {
+                    let k = u * CH + c;
+                    d[k] = if mu { r[k] - t[k] } else { f32::NAN };
                 }
             }
         }
     }
+}
+
+/// `x` where it is finite, else 0 (a select, which vectorises).
+#[inline(always)]
+fn finite_or_zero(x: f32) -> f32 {
+    if x.is_finite() { x } else { 0.0 }
 }
 
 /// Adds `weight · Σ ‖∇r − ∇t‖² / n_pixels` over the `channels` interleaved channels of `render` against `target`
@@ -54,64 +72,68 @@ pub fn gradient_loss(
     weight: f32,
     grad: &mut [f32],
 ) -> f64 {
+    match channels {
+        1 => gradient_loss_ch::<1>(render, target, w, h, mask, weight, grad),
+        3 => gradient_loss_ch::<3>(render, target, w, h, mask, weight, grad),
+        c => panic!("gradient_loss: {c} channels (1 or 3 expected)"),
+    }
+}
+
+fn gradient_loss_ch<const CH: usize>(
+    render: &[f32],
+    target: &[f32],
+    w: usize,
+    h: usize,
+    mask: Option<&[bool]>,
+    weight: f32,
+    grad: &mut [f32],
+) -> f64 {
     if weight == 0.0 || w == 0 || h == 0 {
         return 0.0;
     }
     let norm = weight / (w * h) as f32;
-    let ch = channels;
-    let rl = w * ch;
-    let row = |v: usize| v * rl..(v + 1) * rl;
-    // The residual of each difference to the right (of row v) and down (from row v to v + 1), 0 where it does not
-    // count. The inner loops run over a row's values as selects, so they vectorise.
-    let right = |v: usize, va: &[bool], rx: &mut [f32]| {
-        let (r0, t0) = (&render[row(v)], &target[row(v)]);
-        for k in 0..rl - ch {
-            let e = (r0[k + ch] - r0[k]) - (t0[k + ch] - t0[k]);
-            rx[k] = if va[k] & va[k + ch] { e } else { 0.0 };
-        }
-        rx[rl - ch..].fill(0.0);
-    };
-    let down = |v: usize, va: &[bool], vb: &[bool], ry: &mut [f32]| {
-        let (r0, t0, r1, t1) = (&render[row(v)], &target[row(v)], &render[row(v + 1)], &target[row(v + 1)]);
-        for k in 0..rl {
-            let e = (r1[k] - r0[k]) - (t1[k] - t0[k]);
-            ry[k] = if va[k] & vb[k] { e } else { 0.0 };
-        }
-    };
-    // One pass, rows in parallel: each row makes its own differences and the one down from the row above (made
-    // twice rather than stored), counts its own in the loss, and gathers its pixels' share of the gradient.
+    let rl = w * CH;
+    // ∇r − ∇t = ∇d for the residual d = r − t, to the right (within row v) and down (row v to v + 1). One pass,
+    // rows in parallel: each row makes the residuals of itself and its neighbours (up to three times rather than
+    // stored), counts its own differences in the loss, and gathers its pixels' share of the gradient.
     let k2 = 2.0 * norm;
     grad.par_chunks_mut(rl)
         .enumerate()
         .with_min_len(4)
         .map_init(
-            || (vec![false; 3 * rl], vec![0f32; 3 * rl]),
-            |(va, res), (v, gr)| {
-                let (v_up, rest) = va.split_at_mut(rl);
-                let (v_here, v_down) = rest.split_at_mut(rl);
-                let (rx, rest) = res.split_at_mut(rl);
-                let (ry, ry_up) = rest.split_at_mut(rl);
-                valid_row(target, mask, w, ch, v, v_here);
-                right(v, v_here, rx);
-                if v + 1 < h {
-                    valid_row(target, mask, w, ch, v + 1, v_down);
-                    down(v, v_here, v_down, ry);
-                } else {
-                    ry.fill(0.0);
-                }
+            || vec![0f32; 4 * rl],
+            |buf, (v, gr)| {
+                let (dp, rest) = buf.split_at_mut(rl);
+                let (dh, rest) = rest.split_at_mut(rl);
+                let (dn, ex) = rest.split_at_mut(rl);
+                residual_row::<CH>(render, target, mask, w, v, dh);
+                // Outside the image nothing counts.
                 if v > 0 {
-                    valid_row(target, mask, w, ch, v - 1, v_up);
-                    down(v - 1, v_up, v_here, ry_up);
+                    residual_row::<CH>(render, target, mask, w, v - 1, dp);
                 } else {
-                    ry_up.fill(0.0);
+                    dp.fill(f32::NAN);
                 }
+                if v + 1 < h {
+                    residual_row::<CH>(render, target, mask, w, v + 1, dn);
+                } else {
+                    dn.fill(f32::NAN);
+                }
+                for k in 0..rl - CH {
+                    ex[k] = finite_or_zero(dh[k + CH] - dh[k]);
+                }
+                ex[rl - CH..].fill(0.0);
+                // Σ of the down differences² in eight lanes (one running sum would not vectorise).
+                let mut acc = [0f32; 8];
                 for k in 0..rl {
-                    gr[k] += k2 * (ry_up[k] - rx[k] - ry[k]);
+                    let down = finite_or_zero(dn[k] - dh[k]);
+                    let up = finite_or_zero(dh[k] - dp[k]);
+                    acc[k % 8] += down * down;
+                    gr[k] += k2 * (up - ex[k] - down);
                 }
-                for k in ch..rl {
-                    gr[k] += k2 * rx[k - ch];
+                for k in CH..rl {
+                    gr[k] += k2 * ex[k - CH];
                 }
-                (norm * (sum_sq(rx) + sum_sq(ry))) as f64
+                (norm * (sum_sq(ex) + acc.iter().sum::<f32>())) as f64
             },
         )
         .sum()
@@ -506,6 +528,43 @@ mod tests {
         let td: Vec<f32> = t.iter().map(|v| v + 1.0).collect();
         fd_check(&|x, g| l1_loss(x, &td, 3, Some(&mask), 1.5, g), &x);
         fd_check(&|x, g| ssim_loss(x, &clean, w, h, 3, 0.5, g).0, &x);
+    }
+
+    #[test]
+    fn gradient_loss_is_the_sum_over_valid_differences() {
+        // Against the definition, pair by pair in f64: Σ over right and down neighbours that both count.
+        let (w, h) = (19, 11);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for ch in [1, 3] {
+            let r: Vec<f32> = (0..w * h * ch).map(|_| rng.random_range(0.0..2.0)).collect();
+            let t: Vec<f32> =
+                (0..w * h * ch).map(|i| if i % 7 == 3 { f32::NAN } else { rng.random_range(0.0..2.0) }).collect();
+            let mask: Vec<bool> = (0..w * h).map(|i| i % 4 != 1).collect();
+            for m in [None, Some(&mask[..])] {
+                let ok = |u: usize, v: usize, c: usize| {
+                    t[(v * w + u) * ch + c].is_finite() && m.is_none_or(|m| m[v * w + u])
+                };
+                let val = |a: &[f32], u: usize, v: usize, c: usize| a[(v * w + u) * ch + c] as f64;
+                let mut want = 0f64;
+                for v in 0..h {
+                    for u in 0..w {
+                        for c in 0..ch {
+                            for (u1, v1) in [(u + 1, v), (u, v + 1)] {
+                                if u1 < w && v1 < h && ok(u, v, c) && ok(u1, v1, c) {
+                                    let e = (val(&r, u1, v1, c) - val(&r, u, v, c))
+                                        - (val(&t, u1, v1, c) - val(&t, u, v, c));
+                                    want += e * e;
+                                }
+                            }
+                        }
+                    }
+                }
+                want *= 2.0 / (w * h) as f64;
+                let mut g = vec![0f32; r.len()];
+                let got = gradient_loss(&r, &t, w, h, ch, m, 2.0, &mut g);
+                assert!((got - want).abs() < 1e-5 * want, "{ch} channels, mask {}: {got} vs {want}", m.is_some());
+            }
+        }
     }
 
     #[test]
