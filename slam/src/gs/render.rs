@@ -316,8 +316,9 @@ fn composite(raw: f32, t: f32) -> (f32, f32, f32) {
 fn forward_tile_body<const FMA: bool>(list: &[Lite], ox: f32, oy: f32, o: &mut TileOut) -> usize {
     let (mut gx, mut gy) = ([0f32; STRIDE], [0f32; TILE_H]);
     for (n, sp) in list.iter().enumerate() {
-        // Early termination of the whole tile, checked now and then.
-        if n % 32 == 31 && lane_max(&o.t) <= 0.0 {
+        // Early termination of the whole tile, checked now and then: a check scans the whole tile (272 vectors at
+        // 128×16), and on maps seeded from depth it rarely fires, so every 32 entries it cost 1 % of a map update.
+        if n % 256 == 255 && lane_max(&o.t) <= 0.0 {
             return n;
         }
         let (x0, x1, y0, y1) = footprint(sp, ox, oy);
