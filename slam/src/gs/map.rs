@@ -391,6 +391,7 @@ mod tests {
     fn keyframe_steps_run_coarse_where_the_coarse_level_runs() {
         for (coarse_keyframes, width, expected) in [(true, 1, 8 + 8), (false, 1, 8), (true, 1000, 0)] {
             let mut cfg = GsConfig { coarse_min_width: width, ..GsConfig::default() };
+            cfg.map.iterations = 24;
             cfg.map.coarse_iterations = 8;
             cfg.map.coarse_keyframes = coarse_keyframes;
             let (mut m, frame, _) = mapper_with_a_gaussian_out_of_view(&cfg);

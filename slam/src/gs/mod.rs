@@ -128,8 +128,8 @@ pub struct MapConfig {
 impl Default for MapConfig {
     fn default() -> Self {
         MapConfig {
-            iterations: 24,
-            coarse_iterations: 16,
+            iterations: 20,
+            coarse_iterations: 12,
             coarse_keyframes: true,
             alpha_opacity: 0.01,
             beta_ssim: 0.5,
@@ -335,7 +335,7 @@ mod tests {
         let (t, m) = (&cfg.track, &cfg.map);
         assert_eq!(cfg.coarse_steps(320, t.coarse_iterations, t.iterations), 0);
         assert_eq!(cfg.coarse_steps(640, t.coarse_iterations, t.iterations), 5);
-        assert_eq!(cfg.coarse_steps(1280, m.coarse_iterations, m.iterations), 16);
+        assert_eq!(cfg.coarse_steps(1280, m.coarse_iterations, m.iterations), 12);
         // The no-odometry ablation tracks longer; a shorter run has fewer steps to give.
         assert_eq!(cfg.coarse_steps(640, 5, 3), 3);
     }
