@@ -283,7 +283,7 @@ fn heldout_views_render_from_the_final_map() {
     let r = full_run();
     eprintln!("psnr {:?} ssim {:?} gaussians {}", r.psnr, r.ssim, r.gaussians);
     assert!(r.psnr.len() >= 2);
-    // The floor. Measured: 31.14 and 29.11 dB (mean 30.1), SSIM 0.90 / 0.86, with these priors and the
+    // The floor. Measured: 31.46 and 29.28 dB (mean 30.4), SSIM 0.90 / 0.86, with these priors and the
     // final refinement.
     assert!(mean(&r.psnr) >= 28.0, "held-out PSNR {:.2} dB", mean(&r.psnr));
     assert!(mean(&r.ssim) > 0.8, "held-out SSIM {:.3}", mean(&r.ssim));
@@ -301,7 +301,7 @@ fn tracking_reduces_the_camera_pose_error() {
         t(&r.tracked_err) * 100.0,
         a(&r.tracked_err).to_degrees()
     );
-    // Both must come down. Measured: 2.45 cm / 0.60° -> 1.78 cm / 0.20°. Without the L1 depth term (`track.w_depth_l1 = 0`, the paper's gradient losses alone)
+    // Both must come down. Measured: 2.45 cm / 0.60° -> 1.71 cm / 0.20°. Without the L1 depth term (`track.w_depth_l1 = 0`, the paper's gradient losses alone)
     // the translation stays at 2.43 cm: a 2 cm shift is ≈1 px of parallax at these ranges.
     assert!(a(&r.tracked_err) < 0.6 * a(&r.prior_err), "rotation not reduced");
     assert!(t(&r.tracked_err) < 0.85 * t(&r.prior_err), "translation not reduced");

@@ -6,7 +6,8 @@
 //!    every parameter, cycling over the current frame and the selected keyframes: the most recent one and the one
 //!    overlapping most with the current view (overlap: the share of the current frame's back-projected depth that
 //!    lands inside the keyframe's image); the first `map.coarse_iterations` steps at half resolution
-//!    (where that is at least `coarse_min_width` wide);
+//!    (where that is at least `coarse_min_width` wide), and there the keyframes' steps at the resolution halved
+//!    `map.keyframe_halvings` times;
 //! 3. prune nearly transparent (o < τ) and oversized Gaussians;
 //! 4. every n-th mapped frame becomes a keyframe;
 //! 5. after the sequence, [`Mapper::refine`] optimises over all keyframes in turn (`map.final_iterations`).
@@ -40,7 +41,7 @@ pub struct MapStats {
     /// Loss of the current frame at its first and last full-resolution step (NaN when every step is coarse).
     pub loss_first: f64,
     pub loss_last: f64,
-    /// Steps that ran at half resolution (of `map.iterations`).
+    /// Steps that ran below full resolution (of `map.iterations`).
     pub coarse_steps: usize,
     pub ms_densify: f64,
     pub ms_optimise: f64,
@@ -104,9 +105,9 @@ impl<'a> MapLevel<'a> {
 }
 
 /// Adam over every Gaussian parameter, one view per step as `schedule` says (indices into `views`), the first
-/// `n_coarse` steps at half resolution, and with `map.coarse_keyframes` the steps on the views not flagged `true`
-/// (the current frame's) too; returns the first and last full-resolution loss of the current frame and how many steps
-/// ran at half resolution.
+/// `n_coarse` steps at half resolution, and where the coarse level runs (`n_coarse > 0`) the steps on the views not
+/// flagged `true` (the keyframes) at the resolution halved `map.keyframe_halvings` times; returns the first and last
+/// full-resolution loss of the current frame and how many steps ran below full resolution.
 fn optimise(
     gaussians: &mut Gaussians,
     renderer: &Renderer,
@@ -121,9 +122,19 @@ fn optimise(
     }
     let n_coarse = n_coarse.min(schedule.len());
     let mut fine = MapLevel::new(Cow::Borrowed(renderer), views.iter().map(|v| Cow::Borrowed(v.0)).collect(), cfg);
-    let mut coarse = (n_coarse > 0).then(|| {
-        MapLevel::new(Cow::Owned(renderer.halved()), views.iter().map(|v| Cow::Owned(v.0.halved())).collect(), cfg)
-    });
+    // A level `halvings` times halved (none for 0).
+    let level = |halvings: usize| {
+        (halvings > 0).then(|| {
+            let r = (1..halvings).fold(renderer.halved(), |r, _| r.halved());
+            let frames =
+                views.iter().map(|v| Cow::Owned((1..halvings).fold(v.0.halved(), |f, _| f.halved()))).collect();
+            MapLevel::new(Cow::Owned(r), frames, cfg)
+        })
+    };
+    let mut coarse = if n_coarse > 0 { level(1) } else { None };
+    let kf_halvings = if n_coarse > 0 { mc.keyframe_halvings } else { 0 };
+    // The keyframes' level: the coarse one itself when that is one halving.
+    let mut keyframe_level = if kf_halvings > 1 { level(kf_halvings) } else { None };
     let n = gaussians.len();
     let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
@@ -132,8 +143,13 @@ fn optimise(
     let mut n_coarse_run = 0;
     for (step, &k) in schedule.iter().enumerate() {
         let (_, pose, is_current) = views[k];
-        let coarse_step = step < n_coarse || (mc.coarse_keyframes && !is_current);
-        let lv = match coarse.as_mut().filter(|_| coarse_step) {
+        let lv = match (is_current, kf_halvings) {
+            (false, 1) => coarse.as_mut(),
+            (false, 2..) => keyframe_level.as_mut(),
+            _ => coarse.as_mut().filter(|_| step < n_coarse),
+        };
+        let coarse_step = lv.is_some();
+        let lv = match lv {
             Some(c) => {
                 n_coarse_run += 1;
                 c
@@ -389,16 +405,16 @@ mod tests {
 
     #[test]
     fn keyframe_steps_run_coarse_where_the_coarse_level_runs() {
-        for (coarse_keyframes, width, expected) in [(true, 1, 8 + 8), (false, 1, 8), (true, 1000, 0)] {
+        for (halvings, width, expected) in [(2, 1, 8 + 8), (1, 1, 8 + 8), (0, 1, 8), (2, 1000, 0)] {
             let mut cfg = GsConfig { coarse_min_width: width, ..GsConfig::default() };
             cfg.map.iterations = 24;
             cfg.map.coarse_iterations = 8;
-            cfg.map.coarse_keyframes = coarse_keyframes;
+            cfg.map.keyframe_halvings = halvings;
             let (mut m, frame, _) = mapper_with_a_gaussian_out_of_view(&cfg);
             assert_eq!(m.keyframes.len(), 1);
             // 24 steps, the keyframe's on the odd ones: 8 of them after the first 8 coarse steps.
             let stats = m.update(&frame, &Isometry3::identity(), &cfg);
-            assert_eq!((stats.keyframes_used, stats.coarse_steps), (1, expected), "{coarse_keyframes} {width}");
+            assert_eq!((stats.keyframes_used, stats.coarse_steps), (1, expected), "{halvings} {width}");
             assert!(stats.loss_last < stats.loss_first, "{stats:?}");
         }
     }

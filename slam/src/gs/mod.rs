@@ -92,9 +92,10 @@ pub struct MapConfig {
     /// training): the coarse steps place and colour the new Gaussians for about half the cost, and the full
     /// resolution steps after them refine the detail.
     pub coarse_iterations: usize,
-    /// The keyframes' steps all run at half resolution where the coarse level runs: each keyframe had its
+    /// Where the coarse level runs, the keyframes' steps all run at the resolution halved this many times
+    /// (0: as the current frame's steps; 2: a quarter each way, 160×120 at 640×480): each keyframe had its
     /// full-resolution steps as the current frame, and the later steps on it keep the map consistent with it.
-    pub coarse_keyframes: bool,
+    pub keyframe_halvings: usize,
     /// α of Eq. 23 (opacity regularisation) and β (SSIM term).
     pub alpha_opacity: f32,
     pub beta_ssim: f32,
@@ -128,9 +129,9 @@ pub struct MapConfig {
 impl Default for MapConfig {
     fn default() -> Self {
         MapConfig {
-            iterations: 20,
-            coarse_iterations: 12,
-            coarse_keyframes: true,
+            iterations: 24,
+            coarse_iterations: 16,
+            keyframe_halvings: 2,
             alpha_opacity: 0.01,
             beta_ssim: 0.5,
             tau_opacity: 0.005,
@@ -272,6 +273,9 @@ impl GsConfig {
                 return Err(bad(k, v.to_string(), "must be in 1..=16"));
             }
         }
+        if self.map.keyframe_halvings > 3 {
+            return Err(bad("map.keyframe_halvings", self.map.keyframe_halvings.to_string(), "must be in 0..=3"));
+        }
         for (k, coarse, all) in [
             ("map.coarse_iterations", self.map.coarse_iterations, self.map.iterations),
             ("track.coarse_iterations", self.track.coarse_iterations, self.track.iterations),
@@ -319,6 +323,8 @@ mod tests {
         assert!(e.to_string().contains("densify_stride"), "{e}");
         let e = GsConfig::from_toml_str("[map]\nkeyframe_every = 0", p).expect_err("zero");
         assert!(e.to_string().contains("keyframe_every"), "{e}");
+        let e = GsConfig::from_toml_str("[map]\nkeyframe_halvings = 4", p).expect_err("too small");
+        assert!(e.to_string().contains("map.keyframe_halvings") && e.to_string().contains("0..=3"), "{e}");
         let e = GsConfig::from_toml_str("[track]\niterations = 4\ncoarse_iterations = 5", p).expect_err("more");
         assert!(e.to_string().contains("track.coarse_iterations") && e.to_string().contains("(4)"), "{e}");
     }
@@ -335,7 +341,7 @@ mod tests {
         let (t, m) = (&cfg.track, &cfg.map);
         assert_eq!(cfg.coarse_steps(320, t.coarse_iterations, t.iterations), 0);
         assert_eq!(cfg.coarse_steps(640, t.coarse_iterations, t.iterations), 5);
-        assert_eq!(cfg.coarse_steps(1280, m.coarse_iterations, m.iterations), 12);
+        assert_eq!(cfg.coarse_steps(1280, m.coarse_iterations, m.iterations), 16);
         // The no-odometry ablation tracks longer; a shorter run has fewer steps to give.
         assert_eq!(cfg.coarse_steps(640, 5, 3), 3);
     }
