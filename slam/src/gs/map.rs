@@ -82,36 +82,43 @@ fn map_view_loss(
     loss
 }
 
-/// One resolution level of the map optimisation: its renderer and buffers, the views' frames at that resolution
-/// and their SSIM target sides.
+/// One resolution level of the map optimisation: its renderer and buffers, and per view, made on the view's first
+/// step at this level, its frame at that resolution and the SSIM's target side of it (the views do not change while
+/// they are optimised). A view gets them only at the levels it steps at.
 struct MapLevel<'a> {
     view: RenderLevel<'a>,
-    frames: Vec<Cow<'a, Frame>>,
-    ssim: Vec<Option<SsimTarget>>,
+    frames: Vec<Option<(Cow<'a, Frame>, Option<SsimTarget>)>>,
 }
 
 impl<'a> MapLevel<'a> {
-    fn new(renderer: Cow<'a, Renderer>, frames: Vec<Cow<'a, Frame>>, cfg: &GsConfig) -> MapLevel<'a> {
-        // The SSIM's target side of each view, once (the views do not change while they are optimised).
-        let ssim = frames
-            .iter()
-            .map(|f| {
-                let c = &f.camera;
-                (cfg.map.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3))
-            })
-            .collect();
-        MapLevel { view: RenderLevel::new(renderer), frames, ssim }
+    fn new(renderer: &'a Renderer, halvings: usize, n_views: usize) -> MapLevel<'a> {
+        let r = match halvings {
+            0 => Cow::Borrowed(renderer),
+            h => Cow::Owned((1..h).fold(renderer.halved(), |r, _| r.halved())),
+        };
+        MapLevel { view: RenderLevel::new(r), frames: (0..n_views).map(|_| None).collect() }
     }
+}
+
+/// `frame` with its resolution halved `halvings` times, and the SSIM's target side of it (none when β = 0).
+fn level_frame<'a>(frame: &'a Frame, halvings: usize, cfg: &GsConfig) -> (Cow<'a, Frame>, Option<SsimTarget>) {
+    let f = match halvings {
+        0 => Cow::Borrowed(frame),
+        h => Cow::Owned((1..h).fold(frame.halved(), |f, _| f.halved())),
+    };
+    let c = &f.camera;
+    let ssim = (cfg.map.beta_ssim > 0.0).then(|| SsimTarget::new(&f.rgb, c.width, c.height, 3));
+    (f, ssim)
 }
 
 /// Adam over every Gaussian parameter, one view per step as `schedule` says (indices into `views`), the first
 /// `n_coarse` steps at half resolution, and where the coarse level runs (`n_coarse > 0`) the steps on the views not
 /// flagged `true` (the keyframes) at the resolution halved `map.keyframe_halvings` times; returns the first and last
 /// full-resolution loss of the current frame and how many steps ran below full resolution.
-fn optimise(
+fn optimise<'a>(
     gaussians: &mut Gaussians,
-    renderer: &Renderer,
-    views: &[(&Frame, Isometry3<f64>, bool)],
+    renderer: &'a Renderer,
+    views: &[(&'a Frame, Isometry3<f64>, bool)],
     schedule: &[usize],
     n_coarse: usize,
     cfg: &GsConfig,
@@ -121,20 +128,13 @@ fn optimise(
         return (f64::NAN, f64::NAN, 0);
     }
     let n_coarse = n_coarse.min(schedule.len());
-    let mut fine = MapLevel::new(Cow::Borrowed(renderer), views.iter().map(|v| Cow::Borrowed(v.0)).collect(), cfg);
-    // A level `halvings` times halved (none for 0).
-    let level = |halvings: usize| {
-        (halvings > 0).then(|| {
-            let r = (1..halvings).fold(renderer.halved(), |r, _| r.halved());
-            let frames =
-                views.iter().map(|v| Cow::Owned((1..halvings).fold(v.0.halved(), |f, _| f.halved()))).collect();
-            MapLevel::new(Cow::Owned(r), frames, cfg)
-        })
+    // How many times a step's resolution is halved; the levels (by halvings) are made on their first step.
+    let halvings = |step: usize, is_current: bool| match (n_coarse > 0, is_current) {
+        (false, _) => 0,
+        (true, false) if mc.keyframe_halvings > 0 => mc.keyframe_halvings,
+        _ => usize::from(step < n_coarse),
     };
-    let mut coarse = if n_coarse > 0 { level(1) } else { None };
-    let kf_halvings = if n_coarse > 0 { mc.keyframe_halvings } else { 0 };
-    // The keyframes' level: the coarse one itself when that is one halving.
-    let mut keyframe_level = if kf_halvings > 1 { level(kf_halvings) } else { None };
+    let mut levels: Vec<Option<MapLevel>> = Vec::new();
     let n = gaussians.len();
     let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
@@ -142,25 +142,18 @@ fn optimise(
     let mut gr = GaussianGrads::default();
     let mut n_coarse_run = 0;
     for (step, &k) in schedule.iter().enumerate() {
-        let (_, pose, is_current) = views[k];
-        let lv = match (is_current, kf_halvings) {
-            (false, 1) => coarse.as_mut(),
-            (false, 2..) => keyframe_level.as_mut(),
-            _ => coarse.as_mut().filter(|_| step < n_coarse),
-        };
-        let coarse_step = lv.is_some();
-        let lv = match lv {
-            Some(c) => {
-                n_coarse_run += 1;
-                c
-            }
-            None => &mut fine,
-        };
-        let v = &mut lv.view;
+        let (frame, pose, is_current) = views[k];
+        let h = halvings(step, is_current);
+        n_coarse_run += usize::from(h > 0);
+        if levels.len() <= h {
+            levels.resize_with(h + 1, || None);
+        }
+        let MapLevel { view: v, frames } = levels[h].get_or_insert_with(|| MapLevel::new(renderer, h, views.len()));
+        let (frame_h, ssim_t) = &*frames[k].get_or_insert_with(|| level_frame(frame, h, cfg));
         v.render(gaussians, &pose);
-        let ssim_k = lv.ssim[k].as_ref().map(|t| (t, &mut ssim_scratch));
-        let loss = map_view_loss(&v.out, &lv.frames[k], ssim_k, cfg, &mut v.dl_c, &mut v.dl_d);
-        if is_current && !coarse_step {
+        let ssim_k = ssim_t.as_ref().map(|t| (t, &mut ssim_scratch));
+        let loss = map_view_loss(&v.out, frame_h, ssim_k, cfg, &mut v.dl_c, &mut v.dl_d);
+        if is_current && h == 0 {
             if loss_first.is_nan() {
                 loss_first = loss;
             }

@@ -590,6 +590,7 @@ impl Renderer {
         if pc.z < NEAR_M || !pc.z.is_finite() {
             return None;
         }
+        // `model::sigmoid` by `fast_exp` (clamped where e^x would overflow its exponent bits).
         let opacity = 1.0 / (1.0 + fast_exp((-g.opacity_logit[i]).min(80.0)));
         if opacity < ALPHA_MIN {
             return None;
