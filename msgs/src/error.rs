@@ -12,6 +12,12 @@ pub enum MsgsError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("MCAP {path}: {source}")]
     Mcap { path: PathBuf, source: mcap::McapError },
+    #[error("{path}: not an MCAP file ({found} without the MCAP magic at the start)")]
+    NotMcap { path: PathBuf, found: String },
+    #[error("MCAP {path}: the recording ends early ({damage}); `humanoid log recover` rewrites it as a complete file")]
+    Damaged { path: PathBuf, damage: crate::recording::Damage },
+    #[error("MCAP {path}: {reason}")]
+    Recording { path: PathBuf, reason: String },
     #[error("topic {topic}: message {sequence} has schema {found:?}, not {expected}")]
     SchemaMismatch { topic: String, sequence: u32, found: String, expected: &'static str },
     #[error("topic {topic}: message encoding {encoding:?} is not \"cdr\"")]

@@ -3,16 +3,18 @@
 //! text with dependencies), channels with message encoding `cdr` and rosbag2's `offered_qos_profiles` metadata,
 //! zstd-compressed chunks, message indexes and a summary.
 //!
-//! The writer records no wall-clock time and no host name: the same messages give the same bytes.
+//! The writer records no wall-clock time and no host name: the same messages give the same bytes. Reading is
+//! [`crate::recording`]'s: [`crate::Recording`] for any file, a cut one too.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Read, Seek, Write};
+use std::io::{BufWriter, Seek, Write};
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use crate::{MsgsError, RosMessage, Stamp, cdr};
+
+pub use crate::recording::{McapExtras, McapReader};
 
 /// The quality of service a topic was offered with (what rosbag2 stores so that playback offers the same).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -121,14 +123,29 @@ impl<W: Write + Seek> McapWriter<W> {
 
     /// Adds a channel `topic` of type `M` (its schema added once per type).
     pub fn add_topic<M: RosMessage>(&mut self, topic: &str, qos: Qos) -> Result<Topic<M>, MsgsError> {
-        let text = crate::ros::schema_text(M::NAME).ok_or(MsgsError::UnknownType { type_name: M::NAME })?;
+        let id = self.add_channel(topic, M::NAME, qos)?;
+        Ok(Topic { id, _type: PhantomData })
+    }
+
+    /// Adds the registry's channel `def` (see [`crate::topics`]).
+    pub fn add<M: RosMessage>(&mut self, def: crate::TopicDef<M>) -> Result<Topic<M>, MsgsError> {
+        self.add_topic(def.name, def.qos)
+    }
+
+    /// Adds a channel from its untyped registry entry; returns the channel id for [`McapWriter::write_cdr`].
+    pub fn add_spec(&mut self, spec: &crate::TopicSpec) -> Result<u16, MsgsError> {
+        self.add_channel(spec.name, spec.type_name, spec.qos)
+    }
+
+    fn add_channel(&mut self, topic: &str, type_name: &'static str, qos: Qos) -> Result<u16, MsgsError> {
+        let text = crate::ros::schema_text(type_name).ok_or(MsgsError::UnknownType { type_name })?;
         let path = self.path.clone();
         let err = |source| MsgsError::Mcap { path: path.clone(), source };
-        let schema = self.inner.add_schema(M::NAME, "ros2msg", text.as_bytes()).map_err(err)?;
+        let schema = self.inner.add_schema(type_name, "ros2msg", text.as_bytes()).map_err(err)?;
         let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), qos.offered_qos_profiles())]);
         let id = self.inner.add_channel(schema, topic, "cdr", &metadata).map_err(err)?;
         self.topics.insert(id, topic.to_string());
-        Ok(Topic { id, _type: PhantomData })
+        Ok(id)
     }
 
     /// Writes `msg` received at `log_time` (publish time the same).
@@ -244,85 +261,6 @@ impl McapMessage {
     }
 }
 
-/// Reads the messages of an MCAP file in file order (log-time order for our recordings), streaming: memory holds
-/// one chunk at a time.
-pub struct McapReader<R: Read> {
-    inner: mcap::io::MessageReader<R>,
-    path: PathBuf,
-}
-
-impl McapReader<BufReader<File>> {
-    pub fn open(path: &Path) -> Result<Self, MsgsError> {
-        let file = File::open(path).map_err(|source| MsgsError::Io { path: path.to_path_buf(), source })?;
-        Ok(McapReader { inner: mcap::io::MessageReader::new(BufReader::new(file)), path: path.to_path_buf() })
-    }
-}
-
-impl<R: Read> McapReader<R> {
-    /// Reads from any byte source; `name` is what errors call it.
-    pub fn from_reader(source: R, name: &str) -> Self {
-        McapReader { inner: mcap::io::MessageReader::new(source), path: PathBuf::from(name) }
-    }
-}
-
-impl<R: Read> Iterator for McapReader<R> {
-    type Item = Result<McapMessage, MsgsError>;
-
-    fn next(&mut self) -> Option<Self::Item> {
-        let m = match self.inner.next()? {
-            Ok(m) => m,
-            Err(source) => return Some(Err(MsgsError::Mcap { path: self.path.clone(), source })),
-        };
-        let ch: &Arc<mcap::Channel> = &m.channel;
-        Some(Ok(McapMessage {
-            topic: ch.topic.clone(),
-            schema_name: ch.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-            message_encoding: ch.message_encoding.clone(),
-            log_time: Stamp(m.log_time as i64),
-            publish_time: Stamp(m.publish_time as i64),
-            sequence: m.sequence,
-            data: m.data.into_owned(),
-        }))
-    }
-}
-
-/// The attachments and metadata records of a recording, in file order (a log that was cut off, without its end,
-/// is read up to where it stops).
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct McapExtras {
-    /// `(name, media type, data)`.
-    pub attachments: Vec<(String, String, Vec<u8>)>,
-    pub metadata: Vec<(String, BTreeMap<String, String>)>,
-}
-
-impl McapExtras {
-    pub fn read(path: &Path) -> Result<McapExtras, MsgsError> {
-        let bytes = std::fs::read(path).map_err(|source| MsgsError::Io { path: path.to_path_buf(), source })?;
-        let reader = mcap::read::LinearReader::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|source| MsgsError::Mcap { path: path.to_path_buf(), source })?;
-        let mut out = McapExtras::default();
-        for r in reader {
-            match r {
-                Ok(mcap::records::Record::Attachment { header, data, .. }) => {
-                    out.attachments.push((header.name, header.media_type, data.into_owned()))
-                }
-                Ok(mcap::records::Record::Metadata(m)) => out.metadata.push((m.name, m.metadata)),
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-        Ok(out)
-    }
-
-    pub fn attachment(&self, name: &str) -> Option<&[u8]> {
-        self.attachments.iter().find(|a| a.0 == name).map(|a| a.2.as_slice())
-    }
-
-    pub fn metadata(&self, name: &str) -> Option<&BTreeMap<String, String>> {
-        self.metadata.iter().find(|m| m.0 == name).map(|m| &m.1)
-    }
-}
-
 /// One topic of a recording's summary.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TopicSummary {
@@ -348,46 +286,10 @@ impl McapSummary {
         self.topics.iter().find(|t| t.topic == name)
     }
 
-    /// Reads the summary section only (seeks to the footer; the messages are not read).
+    /// Reads the summary section only (seeks to the footer; the messages are not read): an error for a file
+    /// without one. [`crate::Recording::open`] reads any file, a cut one too.
     pub fn read(path: &Path) -> Result<McapSummary, MsgsError> {
-        use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
-        let io_err = |source| MsgsError::Io { path: path.to_path_buf(), source };
-        let mcap_err = |source| MsgsError::Mcap { path: path.to_path_buf(), source };
-        let mut file = File::open(path).map_err(io_err)?;
-        let mut reader = SummaryReader::new();
-        while let Some(event) = reader.next_event() {
-            match event.map_err(mcap_err)? {
-                SummaryReadEvent::ReadRequest(need) => {
-                    let n = file.read(reader.insert(need)).map_err(io_err)?;
-                    reader.notify_read(n);
-                }
-                SummaryReadEvent::SeekRequest(to) => {
-                    let pos = file.seek(to).map_err(io_err)?;
-                    reader.notify_seeked(pos);
-                }
-            }
-        }
-        let summary = reader.finish().ok_or_else(|| mcap_err(mcap::McapError::BadFooter))?;
-        let stats = summary.stats.clone().unwrap_or_default();
-        let mut topics: Vec<TopicSummary> = summary
-            .channels
-            .values()
-            .map(|ch| TopicSummary {
-                topic: ch.topic.clone(),
-                schema_name: ch.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-                schema_encoding: ch.schema.as_ref().map(|s| s.encoding.clone()).unwrap_or_default(),
-                message_encoding: ch.message_encoding.clone(),
-                message_count: stats.channel_message_counts.get(&ch.id).copied().unwrap_or(0),
-                metadata: ch.metadata.clone(),
-            })
-            .collect();
-        topics.sort_by(|a, b| a.topic.cmp(&b.topic));
-        Ok(McapSummary {
-            message_count: stats.message_count,
-            start: Stamp(stats.message_start_time as i64),
-            end: Stamp(stats.message_end_time as i64),
-            topics,
-        })
+        crate::recording::read_footer_summary(path)
     }
 }
 
