@@ -382,6 +382,30 @@ pub struct CalibConfig {
     pub online: OnlineConfig,
 }
 
+/// Deserializes TOML text; a failure reads "key `a.b`: <what serde says> (line L, column C)", an unknown field named
+/// with the table it is in as the key.
+fn from_toml<'de, T: Deserialize<'de>>(text: &'de str) -> Result<T, String> {
+    let at = |e: &toml::de::Error| match e.span().and_then(|s| text.get(..s.start)) {
+        Some(before) => {
+            let column = before.chars().rev().take_while(|&c| c != '\n').count() + 1;
+            format!(" (line {}, column {column})", before.matches('\n').count() + 1)
+        }
+        None => String::new(),
+    };
+    let de = toml::Deserializer::parse(text).map_err(|e| format!("{}{}", e.message(), at(&e)))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let e = e.into_inner();
+        let unknown = e.message().strip_prefix("unknown field `").and_then(|m| m.split('`').next());
+        let key = match unknown.and_then(|field| path.strip_suffix(field)) {
+            Some(table) if table.is_empty() || table.ends_with('.') => table.trim_end_matches('.'),
+            _ => path.as_str(),
+        };
+        let key = if key.is_empty() || key == "." { String::new() } else { format!("key `{key}`: ") };
+        format!("{key}{}{}", e.message(), at(&e))
+    })
+}
+
 impl CalibConfig {
     pub fn load(path: &Path) -> Result<CalibConfig, CalibError> {
         let text =
@@ -390,8 +414,8 @@ impl CalibConfig {
     }
 
     pub fn from_toml_str(text: &str, source: &Path) -> Result<CalibConfig, CalibError> {
-        let cfg: CalibConfig = toml::from_str(text)
-            .map_err(|e| CalibError::Format { path: source.to_path_buf(), reason: e.to_string() })?;
+        let cfg: CalibConfig =
+            from_toml(text).map_err(|reason| CalibError::Format { path: source.to_path_buf(), reason })?;
         cfg.validate(source)?;
         Ok(cfg)
     }
@@ -525,6 +549,19 @@ mod tests {
         let e = CalibConfig::from_toml_str("[geometric]\nvoxel_m = -1.0\n", Path::new("c.toml")).unwrap_err();
         assert!(e.to_string().contains("geometric.voxel_m") && e.to_string().contains("-1"), "{e}");
         assert_eq!(CalibConfig::from_toml_str("", Path::new("c.toml")).unwrap(), CalibConfig::default());
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let p = Path::new("c.toml");
+        let e = CalibConfig::from_toml_str("[solver]\nhuber_px = \"wide\"\n", p).unwrap_err().to_string();
+        assert!(e.starts_with("c.toml: key `solver.huber_px`: invalid type: string \"wide\", expected f64"), "{e}");
+        assert!(e.ends_with("(line 2, column 12)"), "{e}");
+        let e = CalibConfig::from_toml_str("[geometric]\nvoxel_m = 0.2\n\n[solver]\nhubber_px = 1.0\n", p).unwrap_err();
+        let e = e.to_string();
+        assert!(e.starts_with("c.toml: key `solver`: unknown field `hubber_px`, expected one of"), "{e}");
+        assert!(e.ends_with("(line 5, column 1)"), "{e}");
+        assert!(CalibConfig::from_toml_str("[solver\n", p).unwrap_err().to_string().contains("(line 1, column "));
     }
 
     #[test]

@@ -150,6 +150,30 @@ impl Default for GaitConfig {
     }
 }
 
+/// Deserializes TOML text; a failure reads "key `a.b`: <what serde says> (line L, column C)", an unknown field named
+/// with the table it is in as the key.
+fn from_toml<'de, T: Deserialize<'de>>(text: &'de str) -> Result<T, String> {
+    let at = |e: &toml::de::Error| match e.span().and_then(|s| text.get(..s.start)) {
+        Some(before) => {
+            let column = before.chars().rev().take_while(|&c| c != '\n').count() + 1;
+            format!(" (line {}, column {column})", before.matches('\n').count() + 1)
+        }
+        None => String::new(),
+    };
+    let de = toml::Deserializer::parse(text).map_err(|e| format!("{}{}", e.message(), at(&e)))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let e = e.into_inner();
+        let unknown = e.message().strip_prefix("unknown field `").and_then(|m| m.split('`').next());
+        let key = match unknown.and_then(|field| path.strip_suffix(field)) {
+            Some(table) if table.is_empty() || table.ends_with('.') => table.trim_end_matches('.'),
+            _ => path.as_str(),
+        };
+        let key = if key.is_empty() || key == "." { String::new() } else { format!("key `{key}`: ") };
+        format!("{key}{}{}", e.message(), at(&e))
+    })
+}
+
 fn check(key: &'static str, value: f64, ok: bool, reason: &str) -> Result<(), GaitError> {
     if !value.is_finite() {
         return Err(GaitError::Invalid { key, value, reason: "must be a finite number".into() });
@@ -163,11 +187,16 @@ fn check(key: &'static str, value: f64, ok: bool, reason: &str) -> Result<(), Ga
 impl GaitConfig {
     pub fn load(path: &Path) -> Result<GaitConfig, GaitError> {
         let s = std::fs::read_to_string(path).map_err(|source| GaitError::Io { path: path.into(), source })?;
-        GaitConfig::from_toml_str(&s)
+        GaitConfig::parse(&s, path)
     }
 
+    /// Parses and validates TOML text (errors call it `<toml>`).
     pub fn from_toml_str(s: &str) -> Result<GaitConfig, GaitError> {
-        let c: GaitConfig = toml::from_str(s).map_err(|e| GaitError::Parse { message: e.to_string() })?;
+        GaitConfig::parse(s, Path::new("<toml>"))
+    }
+
+    fn parse(s: &str, source: &Path) -> Result<GaitConfig, GaitError> {
+        let c: GaitConfig = from_toml(s).map_err(|message| GaitError::Parse { path: source.into(), message })?;
         c.validate()?;
         Ok(c)
     }
@@ -279,5 +308,27 @@ mod tests {
         assert!(GaitConfig::from_toml_str(&bad).unwrap_err().to_string().contains("preview.qe"));
         let bad = DEFAULT_GAIT_TOML.replace("[walk]", "[walk]\nbogus = 1");
         assert!(matches!(GaitConfig::from_toml_str(&bad), Err(GaitError::Parse { .. })));
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let e = GaitConfig::from_toml_str("# gait\n[walk]\nsteps = \"many\"\n").unwrap_err().to_string();
+        assert!(
+            e.contains("<toml>: key `walk.steps`: invalid type: string \"many\", expected u32 (line 3, column 9)"),
+            "{e}"
+        );
+        let e = GaitConfig::from_toml_str("[walk]\nstpes = 6\n").unwrap_err().to_string();
+        assert!(e.contains("key `walk`: unknown field `stpes`, expected one of"), "{e}");
+        assert!(e.contains("(line 2, column 1)"), "{e}");
+        // Deeper tables and the file's path.
+        let bad = DEFAULT_GAIT_TOML.replace("qe = 1.0", "qe = [1.0]");
+        let e = GaitConfig::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("key `preview.qe`: invalid type: sequence, expected f64 (line "), "{e}");
+        let path = std::env::temp_dir().join(format!("gait-parse-{}.toml", std::process::id()));
+        std::fs::write(&path, "[walk]\nsteps = \"many\"\n").unwrap();
+        let e = GaitConfig::load(&path).unwrap_err().to_string();
+        std::fs::remove_file(&path).unwrap();
+        assert!(e.contains(&format!("{}: key `walk.steps`", path.display())), "{e}");
+        assert_eq!(e.matches("walk.steps").count(), 1, "{e}");
     }
 }

@@ -11,8 +11,9 @@ pub enum GaitError {
         #[source]
         source: std::io::Error,
     },
-    #[error("gait config is not valid TOML for this schema: {message}")]
-    Parse { message: String },
+    /// `message` names the key path and the line, e.g. "key `walk.steps`: invalid type: ... (line 3, column 9)".
+    #[error("gait config {}: {message}", path.display())]
+    Parse { path: PathBuf, message: String },
     #[error("{key} = {value}: {reason}")]
     Invalid { key: &'static str, value: f64, reason: String },
     #[error(

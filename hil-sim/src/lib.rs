@@ -29,3 +29,33 @@ pub use simtime::{SimTimeHost, SimTimeTransport};
 pub fn shared_bus(cfg: &SimBusConfig, params: &servo::ServoParams) -> SharedBus {
     std::sync::Arc::new(std::sync::Mutex::new(SimBus::new(cfg, params)))
 }
+
+/// Deserializes TOML text; a failure is (key path, "<what serde says> (line L, column C)"): the key empty for a
+/// syntax error or a top-level one, an unknown field's key the table it is in.
+#[cfg(feature = "sensors")]
+pub(crate) fn from_toml_at<'de, T: serde::Deserialize<'de>>(text: &'de str) -> Result<T, (String, String)> {
+    let at = |e: &toml::de::Error| match e.span().and_then(|s| text.get(..s.start)) {
+        Some(before) => {
+            let column = before.chars().rev().take_while(|&c| c != '\n').count() + 1;
+            format!(" (line {}, column {column})", before.matches('\n').count() + 1)
+        }
+        None => String::new(),
+    };
+    let de = toml::Deserializer::parse(text).map_err(|e| (String::new(), format!("{}{}", e.message(), at(&e))))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let e = e.into_inner();
+        let unknown = e.message().strip_prefix("unknown field `").and_then(|m| m.split('`').next());
+        let key = match unknown.and_then(|field| path.strip_suffix(field)) {
+            Some(table) if table.is_empty() || table.ends_with('.') => table.trim_end_matches('.'),
+            _ => path.as_str(),
+        };
+        (if key == "." { String::new() } else { key.to_string() }, format!("{}{}", e.message(), at(&e)))
+    })
+}
+
+/// [`from_toml_at`] with the key in the message: "key `a.b`: <what serde says> (line L, column C)".
+#[cfg(feature = "sensors")]
+pub(crate) fn from_toml<'de, T: serde::Deserialize<'de>>(text: &'de str) -> Result<T, String> {
+    from_toml_at(text).map_err(|(key, e)| if key.is_empty() { e } else { format!("key `{key}`: {e}") })
+}

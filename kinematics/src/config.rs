@@ -2,6 +2,7 @@
 //! of the crate works on a model that is known to be well formed.
 
 use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
 
 use nalgebra::{Isometry3, Matrix3, Translation3, Unit, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -146,9 +147,34 @@ fn inertia_matrix(key: &str, i: [f64; 6]) -> Result<Matrix3<f64>, ModelError> {
     Ok(m)
 }
 
-pub(crate) fn parse(s: &str) -> Result<RobotModel, ModelError> {
-    let raw: RawModel = toml::from_str(s).map_err(|e| ModelError::Parse { message: e.to_string() })?;
+/// Parses and validates `robot.toml` text; `source` (the file, or what the caller calls the text) names it in errors.
+pub(crate) fn parse(s: &str, source: &Path) -> Result<RobotModel, ModelError> {
+    let raw: RawModel = from_toml(s).map_err(|message| ModelError::Parse { path: source.into(), message })?;
     build(raw)
+}
+
+/// Deserializes TOML text; a failure reads "key `a.b`: <what serde says> (line L, column C)", an unknown field named
+/// with the table it is in as the key.
+fn from_toml<'de, T: Deserialize<'de>>(text: &'de str) -> Result<T, String> {
+    let at = |e: &toml::de::Error| match e.span().and_then(|s| text.get(..s.start)) {
+        Some(before) => {
+            let column = before.chars().rev().take_while(|&c| c != '\n').count() + 1;
+            format!(" (line {}, column {column})", before.matches('\n').count() + 1)
+        }
+        None => String::new(),
+    };
+    let de = toml::Deserializer::parse(text).map_err(|e| format!("{}{}", e.message(), at(&e)))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let e = e.into_inner();
+        let unknown = e.message().strip_prefix("unknown field `").and_then(|m| m.split('`').next());
+        let key = match unknown.and_then(|field| path.strip_suffix(field)) {
+            Some(table) if table.is_empty() || table.ends_with('.') => table.trim_end_matches('.'),
+            _ => path.as_str(),
+        };
+        let key = if key.is_empty() || key == "." { String::new() } else { format!("key `{key}`: ") };
+        format!("{key}{}{}", e.message(), at(&e))
+    })
 }
 
 fn build(raw: RawModel) -> Result<RobotModel, ModelError> {
@@ -452,6 +478,44 @@ mod tests {
         RobotModel::from_toml_str(&toml::to_string(t).expect("serialises"))
     }
 
+    /// The line (1-based) of the first line of `text` that starts with `prefix`.
+    fn line_of(text: &str, prefix: &str) -> usize {
+        text.lines().position(|l| l.starts_with(prefix)).expect("line present") + 1
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let old = "[joint.l_knee_pitch]\nparent = \"l_thigh\"\n";
+        assert!(DEFAULT_MODEL_TOML.contains(old));
+        let bad = DEFAULT_MODEL_TOML.replace(old, "[joint.l_knee_pitch]\nparent = 7\n");
+        let line = line_of(&bad, "parent = 7");
+        let e = RobotModel::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("<toml>"), "{e}");
+        assert!(
+            e.contains(&format!(
+                "key `joint.l_knee_pitch.parent`: invalid type: integer `7`, expected a string (line {line}, column 10)"
+            )),
+            "{e}"
+        );
+        assert_eq!(e.matches("l_knee_pitch").count(), 1, "the key once: {e}");
+
+        let bad = DEFAULT_MODEL_TOML.replace(old, "[joint.l_knee_pitch]\nparnet = \"l_thigh\"\n");
+        let line = line_of(&bad, "parnet");
+        let e = RobotModel::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("key `joint.l_knee_pitch`: unknown field `parnet`, expected one of"), "{e}");
+        assert!(e.contains(&format!("(line {line}, column 1)")), "{e}");
+
+        // A file's path is named; a syntax error has a line but no key.
+        let dir = std::env::temp_dir().join(format!("kinematics-parse-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("robot.toml");
+        std::fs::write(&path, "[robot]\nname = \"x\"\n[servo\n").unwrap();
+        let e = RobotModel::load(&path).unwrap_err().to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(e.contains(&path.display().to_string()) && e.contains("(line 3, column "), "{e}");
+        assert!(!e.contains("key `"), "{e}");
+    }
+
     fn set(t: &mut Table, path: &[&str], v: Value) {
         let mut cur = t;
         for k in &path[..path.len() - 1] {
@@ -638,7 +702,7 @@ mod tests {
         let mut t = shipped();
         set(&mut t, &["joint", "head_pan", "lowr"], Value::Float(-1.0));
         match load(&t) {
-            Err(ModelError::Parse { message }) => assert!(message.contains("lowr"), "{message}"),
+            Err(ModelError::Parse { message, .. }) => assert!(message.contains("lowr"), "{message}"),
             other => panic!("expected Parse, got {other:?}"),
         }
         // A joint named like a link: URDF would have two things of one name.

@@ -12,8 +12,10 @@ pub enum ModelError {
         #[source]
         source: std::io::Error,
     },
-    #[error("robot model is not valid TOML for this schema: {message}")]
-    Parse { message: String },
+    /// `message` names the key path and the line, e.g. "key `joint.l_knee_pitch.lower`: invalid type: ... (line 9,
+    /// column 9)".
+    #[error("robot model {}: {message}", path.display())]
+    Parse { path: PathBuf, message: String },
     #[error("{key} = {value}: must be positive")]
     NonPositive { key: String, value: f64 },
     #[error("{key} = {value}: must be a finite number")]

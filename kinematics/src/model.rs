@@ -199,12 +199,12 @@ impl RobotModel {
     /// Loads and validates a model file.
     pub fn load(path: &Path) -> Result<RobotModel, ModelError> {
         let s = std::fs::read_to_string(path).map_err(|source| ModelError::Io { path: path.to_path_buf(), source })?;
-        RobotModel::from_toml_str(&s)
+        config::parse(&s, path)
     }
 
-    /// Parses and validates a model from TOML text.
+    /// Parses and validates a model from TOML text (errors call it `<toml>`).
     pub fn from_toml_str(s: &str) -> Result<RobotModel, ModelError> {
-        config::parse(s)
+        config::parse(s, Path::new("<toml>"))
     }
 
     pub(crate) fn assemble(

@@ -140,10 +140,10 @@ impl PhysicsConfig {
     }
 
     pub fn from_toml_str(text: &str, path: &Path) -> Result<PhysicsConfig, PhysicsError> {
-        let cfg: PhysicsConfig = toml::from_str(text).map_err(|e| PhysicsError::Config {
+        let cfg: PhysicsConfig = crate::from_toml_at(text).map_err(|(key, reason)| PhysicsError::Config {
             path: path.display().to_string(),
-            key: String::new(),
-            reason: e.message().to_string(),
+            key,
+            reason,
         })?;
         cfg.validate().map_err(|(key, reason)| PhysicsError::Config {
             path: path.display().to_string(),
@@ -178,5 +178,23 @@ impl PhysicsConfig {
         range("fall.max_tilt_deg", self.fall.max_tilt_deg, 1.0, 90.0)?;
         range("start.clearance", self.start.clearance, 0.0, 0.1)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let p = Path::new("physics.toml");
+        let e = PhysicsConfig::from_toml_str("imu_seed = 7\n[world]\ndt = \"fast\"\n", p).unwrap_err().to_string();
+        assert_eq!(e, "physics.toml: `world.dt`: invalid type: string \"fast\", expected f64 (line 3, column 6)");
+        let e = PhysicsConfig::from_toml_str("[contact]\nfriction = 0.8\nfricton = 0.9\n", p).unwrap_err().to_string();
+        assert!(e.starts_with("physics.toml: `contact`: unknown field `fricton`, expected one of"), "{e}");
+        assert!(e.ends_with("(line 3, column 1)"), "{e}");
+        // The shipped file loads.
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/physics.toml");
+        PhysicsConfig::load(&shipped).expect("config/physics.toml loads");
     }
 }

@@ -270,8 +270,8 @@ impl SensorsConfig {
     }
 
     pub fn from_toml_str(text: &str, source: &Path) -> Result<SensorsConfig, SensorError> {
-        let cfg: SensorsConfig = toml::from_str(text)
-            .map_err(|e| SensorError::Toml { path: source.to_path_buf(), message: e.to_string() })?;
+        let cfg: SensorsConfig =
+            crate::from_toml(text).map_err(|message| SensorError::Toml { path: source.to_path_buf(), message })?;
         cfg.validate(source)?;
         Ok(cfg)
     }
@@ -427,5 +427,17 @@ mod tests {
         assert!(e.contains("imu.rate_hz") && e.contains("-1") && e.contains("s.toml"), "{e}");
         let e = SensorsConfig::from_toml_str("[camera]\nfps = 30\n", Path::new("s.toml")).expect_err("bad").to_string();
         assert!(e.contains("fps"), "{e}");
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let p = Path::new("s.toml");
+        let e = SensorsConfig::from_toml_str("[imu]\nrate_hz = \"fast\"\n", p).unwrap_err().to_string();
+        assert!(e.starts_with("s.toml: key `imu.rate_hz`: invalid type: string \"fast\", expected "), "{e}");
+        assert!(e.ends_with("(line 2, column 11)"), "{e}");
+        let e = SensorsConfig::from_toml_str("[lidar]\nrange_noise_m = 0.03\nrange_nosie_m = 0.03\n", p).unwrap_err();
+        let e = e.to_string();
+        assert!(e.starts_with("s.toml: key `lidar`: unknown field `range_nosie_m`, expected one of"), "{e}");
+        assert!(e.ends_with("(line 3, column 1)"), "{e}");
     }
 }

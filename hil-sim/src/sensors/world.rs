@@ -410,8 +410,8 @@ impl World {
 
     /// Parses a world from TOML text; `source` is what errors call it.
     pub fn from_toml_str(text: &str, source: &Path) -> Result<World, SensorError> {
-        let raw: WorldToml = toml::from_str(text)
-            .map_err(|e| SensorError::Toml { path: source.to_path_buf(), message: e.to_string() })?;
+        let raw: WorldToml =
+            crate::from_toml(text).map_err(|message| SensorError::Toml { path: source.to_path_buf(), message })?;
         let ck = Checker { source };
 
         ck.unit01("world.sky", &raw.world.sky)?;
@@ -688,6 +688,22 @@ mod tests {
         let bad = MINI.replace("[2.0, 2.0]]", "]").replace(", [2.0, 1.0]", "");
         let e = World::from_toml_str(&bad, Path::new("w")).expect_err("short path").to_string();
         assert!(e.contains("motion.path"), "{e}");
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let line_of = |text: &str, what: &str| text.lines().position(|l| l.contains(what)).expect("present") + 1;
+        let bad = MINI.replace("height = 2.0", "height = \"tall\"");
+        let e = World::from_toml_str(&bad, Path::new("mini.toml")).expect_err("wrong type").to_string();
+        let line = line_of(&bad, "\"tall\"");
+        let want = format!(
+            "mini.toml: key `wall[0].height`: invalid type: string \"tall\", expected f64 (line {line}, column 18)"
+        );
+        assert!(e.starts_with(&want), "{e}");
+        let bad = MINI.replace("size = 0.5", "size = 0.5\n        sise = 0.5");
+        let e = World::from_toml_str(&bad, Path::new("mini.toml")).expect_err("unknown key").to_string();
+        assert!(e.starts_with("mini.toml: key `material.floor`: unknown field `sise`, expected one of"), "{e}");
+        assert!(e.ends_with(&format!("(line {}, column 9)", line_of(&bad, "sise"))), "{e}");
     }
 
     #[test]

@@ -205,8 +205,7 @@ impl GsConfig {
     }
 
     pub fn from_toml_str(text: &str, source: &Path) -> Result<GsConfig, GsError> {
-        let cfg: GsConfig =
-            toml::from_str(text).map_err(|e| GsError::Toml { path: source.into(), message: e.to_string() })?;
+        let cfg: GsConfig = crate::from_toml(text).map_err(|message| GsError::Toml { path: source.into(), message })?;
         cfg.validate(source)?;
         Ok(cfg)
     }
@@ -327,6 +326,21 @@ mod tests {
         assert!(e.to_string().contains("map.keyframe_halvings") && e.to_string().contains("0..=3"), "{e}");
         let e = GsConfig::from_toml_str("[track]\niterations = 4\ncoarse_iterations = 5", p).expect_err("more");
         assert!(e.to_string().contains("track.coarse_iterations") && e.to_string().contains("(4)"), "{e}");
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        let p = Path::new("gs.toml");
+        let e = GsConfig::from_toml_str("lambda_rgb = 1.0\n[map]\niterations = \"many\"\n", p).unwrap_err().to_string();
+        assert!(
+            e.starts_with(
+                "gs.toml: key `map.iterations`: invalid type: string \"many\", expected usize (line 3, column 14)"
+            ),
+            "{e}"
+        );
+        let e = GsConfig::from_toml_str("[track]\niterations = 4\nitertions = 5\n", p).unwrap_err().to_string();
+        assert!(e.starts_with("gs.toml: key `track`: unknown field `itertions`, expected one of"), "{e}");
+        assert!(e.contains("(line 3, column 1)"), "{e}");
     }
 
     #[test]

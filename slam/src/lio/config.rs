@@ -123,7 +123,7 @@ impl LioConfig {
     /// Parses and validates TOML text.
     pub fn from_toml_str(text: &str) -> Result<LioConfig, LioError> {
         let cfg: LioConfig =
-            toml::from_str(text).map_err(|e| LioError::Config { path: "<toml>".into(), reason: e.to_string() })?;
+            crate::from_toml(text).map_err(|reason| LioError::Config { path: "<toml>".into(), reason })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -217,5 +217,32 @@ mod tests {
         assert!(e.to_string().contains("map_voxel_m"), "{e}");
         let e = LioConfig::from_toml_str("nis_gate_probability = 1.5").expect_err("probability");
         assert!(e.to_string().contains("nis_gate_probability"), "{e}");
+    }
+
+    #[test]
+    fn parse_errors_name_the_source_key_and_line() {
+        // The file is flat: a wrong type names its key, an unknown key itself.
+        let e = LioConfig::from_toml_str("# lio\nmin_range_m = 0.3\nmax_iterations = \"four\"\n").unwrap_err();
+        let e = e.to_string();
+        assert!(
+            e.starts_with(
+                "<toml>: key `max_iterations`: invalid type: string \"four\", expected usize (line 3, column 18)"
+            ),
+            "{e}"
+        );
+        let e = LioConfig::from_toml_str("min_range_m = 0.3\nmax_rnage_m = 3.0").unwrap_err().to_string();
+        assert!(
+            e.contains("<toml>: unknown field `max_rnage_m`, expected one of") && e.contains("(line 2, column 1)"),
+            "{e}"
+        );
+        let path = std::env::temp_dir().join(format!("lio-parse-{}.toml", std::process::id()));
+        std::fs::write(&path, "max_iterations = 4.5\n").unwrap();
+        let e = LioConfig::load(&path).unwrap_err().to_string();
+        std::fs::remove_file(&path).unwrap();
+        assert!(
+            e.starts_with(&format!("{}: key `max_iterations`: invalid type: floating point", path.display())),
+            "{e}"
+        );
+        assert!(e.contains("(line 1, column 18)"), "{e}");
     }
 }
