@@ -22,7 +22,7 @@ use hil_sim::sensors::{RecordOptions, ScriptedMotion, SensorsConfig, World, reco
 use kinematics::{Joint, RobotModel};
 use msgs::convert::{pose_from_ros, stamp_of, transform_from_ros};
 use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
-use msgs::{CameraIntrinsics, Image, JointStateSample, LidarFrame, McapReader, Stamp, Trajectory};
+use msgs::{CameraIntrinsics, Image, JointStateSample, LidarFrame, Recording, Stamp, Trajectory, frames, topics};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -75,40 +75,41 @@ fn record_lab(path: &Path, duration_s: f64) {
 /// Reads a recording into frames with true camera poses.
 fn load(path: &Path) -> Sequence {
     let model = RobotModel::load(&root().join("config/robot.toml")).expect("robot.toml");
-    let mut truth = Trajectory::new("world", "base");
+    let mut truth = Trajectory::new(frames::WORLD, frames::BASE);
     let mut images = Vec::new();
     let mut info: Option<CameraIntrinsics> = None;
     let mut lidar = Vec::new();
     let mut joints: Vec<JointStateSample> = Vec::new();
     let mut t_head_camera = model.t_head_camera();
     let mut t_base_lidar = model.t_base_lidar();
-    for m in McapReader::open(path).expect("opens") {
-        let m = m.expect("reads");
+    let rec = Recording::open(path).expect("opens");
+    assert!(rec.is_complete());
+    for m in rec.messages().expect("reads") {
         match m.topic.as_str() {
-            "/ground_truth/odom" => {
+            t if t == topics::GROUND_TRUTH.name => {
                 let o: nav_msgs::Odometry = m.decode().expect("odom");
                 truth.push(stamp_of(&o.header), pose_from_ros(&o.pose.pose));
             }
-            "/camera/image_raw" => {
+            t if t == topics::CAMERA_IMAGE.name => {
                 images.push(Image::from_ros(&m.decode::<sensor_msgs::Image>().expect("image")).expect("image"))
             }
-            "/camera/camera_info" if info.is_none() => {
+            t if t == topics::CAMERA_INFO.name && info.is_none() => {
                 let ci: sensor_msgs::CameraInfo = m.decode().expect("info");
                 info = Some(CameraIntrinsics::from_camera_info(&ci).expect("intrinsics"));
             }
-            "/lidar/points" => lidar.push(
+            t if t == topics::LIDAR.name => lidar.push(
                 LidarFrame::from_pointcloud2(&m.decode::<sensor_msgs::PointCloud2>().expect("cloud")).expect("frame"),
             ),
-            "/joint_states" => joints.push(
+            t if t == topics::JOINT_STATES.name => joints.push(
                 JointStateSample::from_ros(&m.decode::<sensor_msgs::JointState>().expect("joints")).expect("joints"),
             ),
-            "/tf_static" => {
+            t if t == topics::TF_STATIC.name => {
                 let tf: tf2_msgs::TFMessage = m.decode().expect("tf");
                 for t in &tf.transforms {
                     let (p, c) = (t.header.frame_id.as_str(), t.child_frame_id.as_str());
                     match (p, c) {
-                        ("head", "camera") => t_head_camera = transform_from_ros(&t.transform),
-                        ("base", "lidar") => t_base_lidar = transform_from_ros(&t.transform),
+                        (frames::HEAD, frames::CAMERA) => t_head_camera = transform_from_ros(&t.transform),
+                        (frames::BASE, frames::LIDAR) => t_base_lidar = transform_from_ros(&t.transform),
                         _ => {}
                     }
                 }

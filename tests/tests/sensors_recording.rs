@@ -16,7 +16,7 @@ use hil_sim::sensors::{RecordOptions, ScriptedMotion, SensorsConfig, World, reco
 use kinematics::RobotModel;
 use msgs::convert::{pose_from_ros, stamp_of, transform_from_ros};
 use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
-use msgs::{Image, LidarFrame, McapReader, McapSummary, Stamp, Trajectory};
+use msgs::{Image, LidarFrame, McapSummary, Stamp, Trajectory, frames, topics};
 use nalgebra::{Isometry3, Point3, Vector3};
 
 const SEED: u64 = 7;
@@ -81,7 +81,7 @@ impl Recording {
     }
 
     fn truth_track(&self) -> Trajectory {
-        let mut tr = Trajectory::new("world", "base");
+        let mut tr = Trajectory::new(frames::WORLD, frames::BASE);
         for o in &self.truth {
             assert!(tr.push(stamp_of(&o.header), pose_from_ros(&o.pose.pose)), "truth stamps increase");
         }
@@ -99,7 +99,9 @@ fn rec() -> &'static Recording {
     REC.get_or_init(|| {
         let path = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sensors_lab.mcap");
         record_to(&path, SEED, DURATION_S, true);
-        let summary = McapSummary::read(&path).expect("summary");
+        let file = msgs::Recording::open(&path).expect("opens");
+        assert!(file.is_complete(), "a finished recording has its summary");
+        let summary = file.summary().clone();
         let mut r = Recording {
             path: path.clone(),
             summary,
@@ -114,25 +116,30 @@ fn rec() -> &'static Recording {
             tf_static: Vec::new(),
             truth: Vec::new(),
         };
-        for m in McapReader::open(&path).expect("opens") {
-            let m = m.expect("message reads");
+        let mut messages = file.messages().expect("opens");
+        for m in messages.by_ref() {
             r.order.push((m.topic.clone(), m.log_time));
             match m.topic.as_str() {
-                "/lidar/points" => {
+                t if t == topics::LIDAR.name => {
                     let pc: sensor_msgs::PointCloud2 = m.decode().expect("PointCloud2");
                     r.lidar.push((m.log_time, LidarFrame::from_pointcloud2(&pc).expect("layout"), pc));
                 }
-                "/imu/data" => r.imu.push(m.decode().expect("Imu")),
-                "/camera/image_raw" => r.images.push(Image::from_ros(&m.decode().expect("Image")).expect("image")),
-                "/camera/camera_info" => r.infos.push(m.decode().expect("CameraInfo")),
-                "/camera/depth" => r.depth.push(Image::from_ros(&m.decode().expect("Image")).expect("depth")),
-                "/joint_states" => r.joints.push(m.decode().expect("JointState")),
-                "/tf" => r.tf.push(m.decode().expect("TFMessage")),
-                "/tf_static" => r.tf_static.push(m.decode().expect("TFMessage")),
-                "/ground_truth/odom" => r.truth.push(m.decode().expect("Odometry")),
+                t if t == topics::IMU.name => r.imu.push(m.decode().expect("Imu")),
+                t if t == topics::CAMERA_IMAGE.name => {
+                    r.images.push(Image::from_ros(&m.decode().expect("Image")).expect("image"))
+                }
+                t if t == topics::CAMERA_INFO.name => r.infos.push(m.decode().expect("CameraInfo")),
+                t if t == topics::CAMERA_DEPTH.name => {
+                    r.depth.push(Image::from_ros(&m.decode().expect("Image")).expect("depth"))
+                }
+                t if t == topics::JOINT_STATES.name => r.joints.push(m.decode().expect("JointState")),
+                t if t == topics::TF.name => r.tf.push(m.decode().expect("TFMessage")),
+                t if t == topics::TF_STATIC.name => r.tf_static.push(m.decode().expect("TFMessage")),
+                t if t == topics::GROUND_TRUTH.name => r.truth.push(m.decode().expect("Odometry")),
                 other => panic!("unexpected topic {other}"),
             }
         }
+        assert!(messages.damage().is_none(), "read to the end");
         r
     })
 }
@@ -141,15 +148,15 @@ fn rec() -> &'static Recording {
 fn topics_types_counts_and_rates() {
     let r = rec();
     let want: BTreeMap<&str, (&str, u64)> = BTreeMap::from([
-        ("/lidar/points", ("sensor_msgs/msg/PointCloud2", 20)),
-        ("/imu/data", ("sensor_msgs/msg/Imu", 800)),
-        ("/camera/image_raw", ("sensor_msgs/msg/Image", 60)),
-        ("/camera/camera_info", ("sensor_msgs/msg/CameraInfo", 60)),
-        ("/camera/depth", ("sensor_msgs/msg/Image", 60)),
-        ("/joint_states", ("sensor_msgs/msg/JointState", 200)),
-        ("/tf", ("tf2_msgs/msg/TFMessage", 200)),
-        ("/tf_static", ("tf2_msgs/msg/TFMessage", 1)),
-        ("/ground_truth/odom", ("nav_msgs/msg/Odometry", 400)),
+        (topics::LIDAR.name, ("sensor_msgs/msg/PointCloud2", 20)),
+        (topics::IMU.name, ("sensor_msgs/msg/Imu", 800)),
+        (topics::CAMERA_IMAGE.name, ("sensor_msgs/msg/Image", 60)),
+        (topics::CAMERA_INFO.name, ("sensor_msgs/msg/CameraInfo", 60)),
+        (topics::CAMERA_DEPTH.name, ("sensor_msgs/msg/Image", 60)),
+        (topics::JOINT_STATES.name, ("sensor_msgs/msg/JointState", 200)),
+        (topics::TF.name, ("tf2_msgs/msg/TFMessage", 200)),
+        (topics::TF_STATIC.name, ("tf2_msgs/msg/TFMessage", 1)),
+        (topics::GROUND_TRUTH.name, ("nav_msgs/msg/Odometry", 400)),
     ]);
     assert_eq!(r.summary.topics.len(), want.len());
     for t in &r.summary.topics {
@@ -157,9 +164,13 @@ fn topics_types_counts_and_rates() {
         assert_eq!((t.schema_name.as_str(), t.message_count), (ty, n), "{}", t.topic);
         assert_eq!((t.schema_encoding.as_str(), t.message_encoding.as_str()), ("ros2msg", "cdr"));
         assert!(t.metadata.contains_key("offered_qos_profiles"), "{} has rosbag2 QoS metadata", t.topic);
+        // The registry's QoS: sensor data best effort, the rest reliable.
+        let qos = topics::spec(&t.topic).expect("a registered topic").qos.offered_qos_profiles();
+        assert_eq!(t.metadata["offered_qos_profiles"], qos, "{}", t.topic);
     }
     assert!(
-        r.summary.topic("/tf_static").expect("tf_static").metadata["offered_qos_profiles"].contains("transient_local")
+        r.summary.topic(topics::TF_STATIC.name).expect("tf_static").metadata["offered_qos_profiles"]
+            .contains("transient_local")
     );
     // Log times never go back, so players and readers without an index see the data in order.
     assert!(r.order.windows(2).all(|w| w[0].1 <= w[1].1), "log times are non-decreasing");
@@ -188,7 +199,7 @@ fn topics_types_counts_and_rates() {
         assert_eq!((img.width, img.height, img.encoding), (640, 480, msgs::ImageEncoding::Rgb8));
         assert_eq!((info.width, info.height, info.distortion_model.as_str()), (640, 480, "plumb_bob"));
         assert_eq!(stamp_of(&info.header), img.stamp);
-        assert_eq!(img.frame_id, "camera");
+        assert_eq!(img.frame_id, frames::CAMERA);
     }
     for (d, img) in r.depth.iter().zip(&r.images) {
         assert_eq!((d.encoding, d.stamp, d.width, d.height), (msgs::ImageEncoding::Depth32F, img.stamp, 640, 480));
@@ -199,13 +210,13 @@ fn topics_types_counts_and_rates() {
     }
     let statics: Vec<(&str, &str)> =
         r.tf_static[0].transforms.iter().map(|t| (t.header.frame_id.as_str(), t.child_frame_id.as_str())).collect();
-    assert_eq!(statics, [("base", "lidar"), ("base", "imu"), ("head", "camera")]);
+    assert_eq!(statics, [(frames::BASE, frames::LIDAR), (frames::BASE, frames::IMU), (frames::HEAD, frames::CAMERA)]);
     assert!(r.tf.iter().all(|t| t.transforms.len() == 1
-        && t.transforms[0].header.frame_id == "base"
-        && t.transforms[0].child_frame_id == "head"));
-    assert!(r.truth.iter().all(|o| o.header.frame_id == "world" && o.child_frame_id == "base"));
+        && t.transforms[0].header.frame_id == frames::BASE
+        && t.transforms[0].child_frame_id == frames::HEAD));
+    assert!(r.truth.iter().all(|o| o.header.frame_id == frames::WORLD && o.child_frame_id == frames::BASE));
     // The mounts are the model's.
-    let d = r.static_tf("base", "lidar").inverse() * m.t_base_lidar();
+    let d = r.static_tf(frames::BASE, frames::LIDAR).inverse() * m.t_base_lidar();
     assert!(d.translation.vector.norm() < 1e-12 && d.rotation.angle() < 1e-12);
 }
 
@@ -251,7 +262,7 @@ fn plane_residuals(
     dist: impl Fn(&Point3<f64>) -> f64,
 ) -> (Vec<f64>, Vec<f64>) {
     let truth = r.truth_track();
-    let t_bl = r.static_tf("base", "lidar");
+    let t_bl = r.static_tf(frames::BASE, frames::LIDAR);
     let t0 = Stamp::from_ros(r.truth[0].header.stamp);
     let (mut own, mut start) = (Vec::new(), Vec::new());
     for (_, frame, _) in r.lidar.iter().filter(|(_, f, _)| f.stamp.secs_since(t0) >= after) {
@@ -310,7 +321,7 @@ fn lidar_intensity_follows_the_checkerboards_reflectance() {
     let Shape::Quad { pose, half } = prim.shape else { panic!("the board is a quad") };
     let Pattern::Checker { size } = world.materials[board].pattern else { panic!("checker pattern") };
     let truth = r.truth_track();
-    let t_bl = r.static_tf("base", "lidar");
+    let t_bl = r.static_tf(frames::BASE, frames::LIDAR);
     let (mut dark, mut bright) = (Vec::new(), Vec::new());
     for (_, frame, _) in &r.lidar {
         for (i, p) in frame.points.iter().enumerate() {
@@ -429,7 +440,7 @@ fn checkerboard_corners_are_where_the_pinhole_model_projects_them() {
         r.tf.iter()
             .map(|m| (stamp_of(&m.transforms[0].header).nanos(), transform_from_ros(&m.transforms[0].transform)))
             .collect();
-    let t_head_camera = r.static_tf("head", "camera");
+    let t_head_camera = r.static_tf(frames::HEAD, frames::CAMERA);
     let mut errors = Vec::new();
     let mut bias = (0.0, 0.0);
     let mut frames_used = 0;
@@ -480,7 +491,7 @@ fn depth_is_aligned_and_metric() {
         r.tf.iter()
             .map(|m| (stamp_of(&m.transforms[0].header).nanos(), transform_from_ros(&m.transforms[0].transform)))
             .collect();
-    let t_head_camera = r.static_tf("head", "camera");
+    let t_head_camera = r.static_tf(frames::HEAD, frames::CAMERA);
     let mut errors = Vec::new();
     let mut valid = 0usize;
     let mut total = 0usize;
@@ -519,7 +530,7 @@ fn imu_reads_the_true_body_rate_and_gravity_plus_bias_and_noise() {
     let r = rec();
     let cfg = config();
     let truth = r.truth_at();
-    let r_bi = r.static_tf("base", "imu").rotation;
+    let r_bi = r.static_tf(frames::BASE, frames::IMU).rotation;
     // Gyro minus the true rate (the odometry twist is in the base frame), where an IMU and a truth stamp coincide.
     let mut residuals = Vec::new();
     let mut true_rates = Vec::new();
@@ -579,7 +590,7 @@ with open(sys.argv[1], 'rb') as f:
         if channel.topic in first:
             continue
         t = channel.topic
-        if t == '/lidar/points':
+        if t == '/livox/lidar':
             first[t] = {'fields': [[f.name, f.offset, f.datatype] for f in msg.fields], 'point_step': msg.point_step,
                         'width': msg.width, 'bytes': len(msg.data), 'stamp': [msg.header.stamp.sec, msg.header.stamp.nanosec]}
         elif t == '/imu/data':
@@ -605,19 +616,19 @@ print(json.dumps({'profile': profile, 'counts': counts, 'first': first}))
     }
     let first = &v["first"];
     let (_, frame, pc) = &r.lidar[0];
-    assert_eq!(first["/lidar/points"]["bytes"].as_u64(), Some(pc.data.len() as u64));
-    assert_eq!(first["/lidar/points"]["width"].as_u64(), Some(frame.points.len() as u64));
-    assert_eq!(first["/lidar/points"]["fields"][6], serde_json::json!(["t", 20, 6]));
-    assert_eq!(first["/imu/data"][0].as_f64(), Some(r.imu[0].angular_velocity.x));
-    assert_eq!(first["/imu/data"][2].as_f64(), Some(-1.0));
-    assert_eq!(first["/camera/camera_info"][0], "plumb_bob");
-    assert_eq!(first["/camera/camera_info"][1].as_array().map(|a| a.len()), Some(5));
-    assert_eq!(first["/camera/image_raw"], serde_json::json!(["rgb8", 640, 480, 1920, 921600]));
-    assert_eq!(first["/camera/depth"], serde_json::json!(["32FC1", 640, 480, 2560, 1228800]));
-    assert_eq!(first["/ground_truth/odom"][0], "base");
-    assert_eq!(first["/ground_truth/odom"][1].as_f64(), Some(r.truth[0].pose.pose.position.x));
-    assert_eq!(first["/tf_static"][0][1], "lidar");
-    assert_eq!(first["/joint_states"][0].as_array().map(|a| a.len()), Some(18));
+    assert_eq!(first[topics::LIDAR.name]["bytes"].as_u64(), Some(pc.data.len() as u64));
+    assert_eq!(first[topics::LIDAR.name]["width"].as_u64(), Some(frame.points.len() as u64));
+    assert_eq!(first[topics::LIDAR.name]["fields"][6], serde_json::json!(["t", 20, 6]));
+    assert_eq!(first[topics::IMU.name][0].as_f64(), Some(r.imu[0].angular_velocity.x));
+    assert_eq!(first[topics::IMU.name][2].as_f64(), Some(-1.0));
+    assert_eq!(first[topics::CAMERA_INFO.name][0], "plumb_bob");
+    assert_eq!(first[topics::CAMERA_INFO.name][1].as_array().map(|a| a.len()), Some(5));
+    assert_eq!(first[topics::CAMERA_IMAGE.name], serde_json::json!(["rgb8", 640, 480, 1920, 921600]));
+    assert_eq!(first[topics::CAMERA_DEPTH.name], serde_json::json!(["32FC1", 640, 480, 2560, 1228800]));
+    assert_eq!(first[topics::GROUND_TRUTH.name][0], frames::BASE);
+    assert_eq!(first[topics::GROUND_TRUTH.name][1].as_f64(), Some(r.truth[0].pose.pose.position.x));
+    assert_eq!(first[topics::TF_STATIC.name][0][1], frames::LIDAR);
+    assert_eq!(first[topics::JOINT_STATES.name][0].as_array().map(|a| a.len()), Some(18));
 
     let script = r#"
 import json, sys
@@ -631,7 +642,7 @@ with AnyReader([Path(sys.argv[1])]) as reader:
     for conn, ts, raw in reader.messages():
         msg = reader.deserialize(raw, conn.msgtype)
         counts[conn.topic] = counts.get(conn.topic, 0) + 1
-        if conn.topic == '/lidar/points' and counts[conn.topic] == 1:
+        if conn.topic == '/livox/lidar' and counts[conn.topic] == 1:
             point_step = msg.point_step
     print(json.dumps({'counts': counts, 'types': types, 'point_step': point_step,
                       'duration': reader.duration, 'start': reader.start_time}))

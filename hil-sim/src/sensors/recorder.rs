@@ -1,8 +1,9 @@
-//! Recording a run to MCAP, in the topics and types a real robot's log has, plus the truth:
+//! Recording a run to MCAP, in the topics, types and QoS of [`msgs::topics`] (what a real robot's log has), plus
+//! the truth:
 //!
 //! | topic | type | rate | frame |
 //! | --- | --- | --- | --- |
-//! | `/lidar/points` | sensor_msgs/PointCloud2 (x y z intensity tag line t) | 10 Hz | `lidar` |
+//! | `/livox/lidar` | sensor_msgs/PointCloud2 (x y z intensity tag line t), full frames | 10 Hz | `lidar` |
 //! | `/imu/data` | sensor_msgs/Imu (no orientation) | 400 Hz | `imu` |
 //! | `/camera/image_raw` | sensor_msgs/Image `rgb8` | 30 Hz | `camera` |
 //! | `/camera/camera_info` | sensor_msgs/CameraInfo `plumb_bob` | 30 Hz | `camera` |
@@ -23,9 +24,9 @@ use std::sync::mpsc;
 
 use kinematics::{Joint, RobotModel};
 use msgs::convert::odometry;
-use msgs::ros::{sensor_msgs, tf2_msgs};
+use msgs::ros::tf2_msgs;
 use msgs::{
-    Image, ImuSample, JointStateSample, McapWriter, MsgsError, Qos, RosMessage, Stamp, StampedTransform, frames,
+    Image, ImuSample, JointStateSample, McapWriter, MsgsError, RosMessage, Stamp, StampedTransform, frames, topics,
 };
 use nalgebra::Isometry3;
 
@@ -37,16 +38,6 @@ use super::lidar::Mid70;
 use super::motion::{MotionSource, velocity_world};
 use super::raycast::Scene;
 use super::world::World;
-
-pub const TOPIC_LIDAR: &str = "/lidar/points";
-pub const TOPIC_IMU: &str = "/imu/data";
-pub const TOPIC_IMAGE: &str = "/camera/image_raw";
-pub const TOPIC_CAMERA_INFO: &str = "/camera/camera_info";
-pub const TOPIC_DEPTH: &str = "/camera/depth";
-pub const TOPIC_JOINTS: &str = "/joint_states";
-pub const TOPIC_TF: &str = "/tf";
-pub const TOPIC_TF_STATIC: &str = "/tf_static";
-pub const TOPIC_TRUTH: &str = "/ground_truth/odom";
 
 /// What to record.
 #[derive(Debug, Clone, PartialEq)]
@@ -112,19 +103,15 @@ pub fn record<W: Write + Seek + Send>(
     let joint_names: Vec<String> = model.joint_names().iter().map(|s| s.to_string()).collect();
 
     let mut w = McapWriter::new(out)?;
-    let ch_lidar = w.add_topic::<sensor_msgs::PointCloud2>(TOPIC_LIDAR, Qos::Reliable)?.channel_id();
-    let ch_imu = w.add_topic::<sensor_msgs::Imu>(TOPIC_IMU, Qos::Reliable)?.channel_id();
-    let ch_image = w.add_topic::<sensor_msgs::Image>(TOPIC_IMAGE, Qos::Reliable)?.channel_id();
-    let ch_info = w.add_topic::<sensor_msgs::CameraInfo>(TOPIC_CAMERA_INFO, Qos::Reliable)?.channel_id();
-    let ch_depth = if with_depth {
-        Some(w.add_topic::<sensor_msgs::Image>(TOPIC_DEPTH, Qos::Reliable)?.channel_id())
-    } else {
-        None
-    };
-    let ch_joints = w.add_topic::<sensor_msgs::JointState>(TOPIC_JOINTS, Qos::Reliable)?.channel_id();
-    let ch_tf = w.add_topic::<tf2_msgs::TFMessage>(TOPIC_TF, Qos::Reliable)?.channel_id();
-    let ch_tf_static = w.add_topic::<tf2_msgs::TFMessage>(TOPIC_TF_STATIC, Qos::Latched)?.channel_id();
-    let ch_truth = w.add_topic::<msgs::ros::nav_msgs::Odometry>(TOPIC_TRUTH, Qos::Reliable)?.channel_id();
+    let ch_lidar = w.add(topics::LIDAR)?.channel_id();
+    let ch_imu = w.add(topics::IMU)?.channel_id();
+    let ch_image = w.add(topics::CAMERA_IMAGE)?.channel_id();
+    let ch_info = w.add(topics::CAMERA_INFO)?.channel_id();
+    let ch_depth = if with_depth { Some(w.add(topics::CAMERA_DEPTH)?.channel_id()) } else { None };
+    let ch_joints = w.add(topics::JOINT_STATES)?.channel_id();
+    let ch_tf = w.add(topics::TF)?.channel_id();
+    let ch_tf_static = w.add(topics::TF_STATIC)?.channel_id();
+    let ch_truth = w.add(topics::GROUND_TRUTH)?.channel_id();
 
     let config_toml = toml::to_string(cfg).unwrap_or_default();
     w.write_metadata(
@@ -169,7 +156,7 @@ pub fn record<W: Write + Seek + Send>(
                 ],
             };
             let mut first = vec![Outgoing { log_time: start, channel: ch_tf_static, data: enc(&tf_static)? }];
-            *counts.entry(TOPIC_TF_STATIC.into()).or_default() += 1;
+            *counts.entry(topics::TF_STATIC.name.into()).or_default() += 1;
 
             let (mut i_imu, mut i_truth, mut i_joint, mut i_cam) = (0u64, 0u64, 0u64, 0u64);
             let imu_sigma = imu.sample_sigma();
@@ -215,7 +202,7 @@ pub fn record<W: Write + Seek + Send>(
                         gyro_variance: imu_sigma.0 * imu_sigma.0,
                         accel_variance: imu_sigma.1 * imu_sigma.1,
                     };
-                    push(&mut batch, TOPIC_IMU, ch_imu, ns, enc(&sample.to_ros())?);
+                    push(&mut batch, topics::IMU.name, ch_imu, ns, enc(&sample.to_ros())?);
                     i_imu += 1;
                 }
 
@@ -227,7 +214,7 @@ pub fn record<W: Write + Seek + Send>(
                     let r_inv = pose.rotation.inverse();
                     let odom =
                         odometry(start.add_nanos(ns), frames::WORLD, frames::BASE, &pose, &(r_inv * v), &(r_inv * w));
-                    push(&mut batch, TOPIC_TRUTH, ch_truth, ns, enc(&odom)?);
+                    push(&mut batch, topics::GROUND_TRUTH.name, ch_truth, ns, enc(&odom)?);
                     i_truth += 1;
                 }
 
@@ -245,7 +232,7 @@ pub fn record<W: Write + Seek + Send>(
                         velocity: Joint::ALL.iter().map(|j| (qb[*j] - qa[*j]) / (2.0 * h)).collect(),
                         effort: Vec::new(),
                     };
-                    push(&mut batch, TOPIC_JOINTS, ch_joints, ns, enc(&js.to_ros())?);
+                    push(&mut batch, topics::JOINT_STATES.name, ch_joints, ns, enc(&js.to_ros())?);
                     let head = StampedTransform {
                         stamp,
                         parent: frames::BASE.into(),
@@ -254,7 +241,7 @@ pub fn record<W: Write + Seek + Send>(
                     };
                     push(
                         &mut batch,
-                        TOPIC_TF,
+                        topics::TF.name,
                         ch_tf,
                         ns,
                         enc(&tf2_msgs::TFMessage { transforms: vec![head.to_ros()] })?,
@@ -266,17 +253,17 @@ pub fn record<W: Write + Seek + Send>(
                     let stamp = start.add_nanos(ns);
                     let (cw, chh) = (cfg.camera.width, cfg.camera.height);
                     let img = Image::new(stamp, frames::CAMERA, cw, chh, msgs::ImageEncoding::Rgb8, frame.rgb)?;
-                    push(&mut batch, TOPIC_IMAGE, ch_image, ns, enc(&img.to_ros())?);
+                    push(&mut batch, topics::CAMERA_IMAGE.name, ch_image, ns, enc(&img.to_ros())?);
                     let info = camera.intrinsics().to_camera_info(stamp, frames::CAMERA);
-                    push(&mut batch, TOPIC_CAMERA_INFO, ch_info, ns, enc(&info)?);
+                    push(&mut batch, topics::CAMERA_INFO.name, ch_info, ns, enc(&info)?);
                     if let (Some(ch), Some(depth)) = (ch_depth, frame.depth) {
                         let d = Image::from_depth_m(stamp, frames::CAMERA, cw, chh, &depth);
-                        push(&mut batch, TOPIC_DEPTH, ch, ns, enc(&d.to_ros())?);
+                        push(&mut batch, topics::CAMERA_DEPTH.name, ch, ns, enc(&d.to_ros())?);
                     }
                 }
 
                 lidar_points += scan.points.len() as u64;
-                push(&mut batch, TOPIC_LIDAR, ch_lidar, t1_ns, enc(&scan.to_pointcloud2())?);
+                push(&mut batch, topics::LIDAR.name, ch_lidar, t1_ns, enc(&scan.to_pointcloud2())?);
 
                 batch.sort_by_key(|m| m.log_time);
                 tx.send(batch).map_err(|_| SensorError::Record { reason: "the MCAP writer stopped".into() })?;

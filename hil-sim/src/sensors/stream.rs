@@ -1,5 +1,6 @@
 //! LiDAR + IMU + ground truth of a run, generated in memory without the camera (for odometry tests and benchmarks:
-//! a minute of data in seconds), and the same written as an MCAP with the recorder's topics and types.
+//! a minute of data in seconds), and the same written as an MCAP with the recorder's topics, types and QoS (those of
+//! [`msgs::topics`]).
 //!
 //! The frames, samples and truth are those [`super::record`] writes for the same world, config, motion and seed
 //! (same random streams), minus the camera topics, joint states and `/tf`.
@@ -8,8 +9,8 @@ use std::io::{Seek, Write};
 
 use kinematics::RobotModel;
 use msgs::convert::odometry;
-use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
-use msgs::{ImuSample, LidarFrame, McapWriter, Qos, Stamp, StampedTransform, Trajectory, frames};
+use msgs::ros::tf2_msgs;
+use msgs::{ImuSample, LidarFrame, McapWriter, Stamp, StampedTransform, Trajectory, frames, topics};
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 
@@ -19,7 +20,6 @@ use super::imu::Imu;
 use super::lidar::Mid70;
 use super::motion::{MotionSource, velocity_world};
 use super::raycast::Scene;
-use super::recorder::{TOPIC_IMU, TOPIC_LIDAR, TOPIC_TF_STATIC, TOPIC_TRUTH};
 use super::world::World;
 
 /// A run's LiDAR frames, IMU samples and ground truth `T_world_base`.
@@ -94,7 +94,7 @@ pub fn generate_lidar_imu(
     Ok(LidarImuRun { lidar: lidar_frames, imu: samples, truth, t_base_lidar, t_base_imu, start })
 }
 
-/// Writes a run as MCAP with the recorder's topics (`/lidar/points`, `/imu/data`, `/tf_static`,
+/// Writes a run as MCAP with the recorder's topics (`/livox/lidar`, `/imu/data`, `/tf_static`,
 /// `/ground_truth/odom`), in log-time order (a LiDAR frame logged at its period's end, as a driver hands it over).
 /// `frame_period_ns` is the LiDAR frame period. The truth twist is differentiated from `motion` when given.
 pub fn write_lidar_imu_mcap<W: Write + Seek>(
@@ -104,10 +104,10 @@ pub fn write_lidar_imu_mcap<W: Write + Seek>(
     out: W,
 ) -> Result<W, SensorError> {
     let mut w = McapWriter::new(out)?;
-    let t_lidar = w.add_topic::<sensor_msgs::PointCloud2>(TOPIC_LIDAR, Qos::Reliable)?;
-    let t_imu = w.add_topic::<sensor_msgs::Imu>(TOPIC_IMU, Qos::Reliable)?;
-    let t_static = w.add_topic::<tf2_msgs::TFMessage>(TOPIC_TF_STATIC, Qos::Latched)?;
-    let t_truth = w.add_topic::<nav_msgs::Odometry>(TOPIC_TRUTH, Qos::Reliable)?;
+    let t_lidar = w.add(topics::LIDAR)?;
+    let t_imu = w.add(topics::IMU)?;
+    let t_static = w.add(topics::TF_STATIC)?;
+    let t_truth = w.add(topics::GROUND_TRUTH)?;
     let st = |parent: &str, child: &str, t: Isometry3<f64>| {
         StampedTransform { stamp: run.start, parent: parent.into(), child: child.into(), transform: t }.to_ros()
     };

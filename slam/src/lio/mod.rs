@@ -562,7 +562,7 @@ impl Lio {
         knots
     }
 
-    /// World-frame points of the local map within `radius` of `center` (for dense depth and /lidar/points).
+    /// World-frame points of the local map within `radius` of `center` (the Gaussian map's dense depth prior).
     pub fn map_points_near(&self, center: &Point3<f64>, radius: f64) -> Vec<Point3<f32>> {
         self.map.points_near(&center.coords, radius)
     }
