@@ -618,46 +618,31 @@ pub struct BagData {
     pub intrinsics: Option<CameraIntrinsics>,
 }
 
-/// Reads the first `max_lidar_frames` full LiDAR frames — `/livox/lidar` in a `humanoid run` log (whose
-/// `/lidar/points` is downsampled), else `/lidar/points` (a `humanoid sim record` dataset) — and `/camera/image_raw`,
-/// `/camera/camera_info`.
+/// Reads the first `max_lidar_frames` full LiDAR frames — on `/livox/lidar`, else an older recording's
+/// `/lidar/points` ([`msgs::topics::LIDAR_FULL_FRAMES`]) — and `/camera/image_raw`, `/camera/camera_info`. A cut
+/// recording (a killed run's `.part`) is read up to its damage.
 pub fn read_bag(path: &Path, max_lidar_frames: usize, max_images: usize) -> Result<BagData, CalibError> {
-    let reader = msgs::McapReader::open(path).map_err(|e| fmt_err(path, e.to_string()))?;
+    let rec = msgs::Recording::open(path).map_err(|e| fmt_err(path, e.to_string()))?;
     let mut out = BagData::default();
-    let mut livox: Vec<LidarFrame> = Vec::new();
-    for m in reader {
-        let m = m.map_err(|e| fmt_err(path, e.to_string()))?;
-        let frames = match m.topic.as_str() {
-            "/livox/lidar" => Some(&mut livox),
-            "/lidar/points" => Some(&mut out.lidar),
-            _ => None,
-        };
-        if let Some(frames) = frames {
-            if frames.len() < max_lidar_frames {
-                let pc: sensor_msgs::PointCloud2 = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
-                frames.push(LidarFrame::from_pointcloud2(&pc).map_err(|e| fmt_err(path, e.to_string()))?);
-            }
-            continue;
+    let lidar = rec.full_lidar_topic().map(|t| t.name);
+    let (image, info) = (msgs::topics::CAMERA_IMAGE.name, msgs::topics::CAMERA_INFO.name);
+    let wanted: Vec<&str> = lidar.into_iter().chain([image, info]).collect();
+    for m in rec.messages_on(&wanted).map_err(|e| fmt_err(path, e.to_string()))? {
+        let t = m.topic.as_str();
+        if Some(t) == lidar && out.lidar.len() < max_lidar_frames {
+            let pc: sensor_msgs::PointCloud2 = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
+            out.lidar.push(LidarFrame::from_pointcloud2(&pc).map_err(|e| fmt_err(path, e.to_string()))?);
+        } else if t == image && out.images.len() < max_images {
+            let im: sensor_msgs::Image = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
+            out.images.push(Image::from_ros(&im).map_err(|e| fmt_err(path, e.to_string()))?);
+        } else if t == info && out.intrinsics.is_none() {
+            let ci: sensor_msgs::CameraInfo = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
+            out.intrinsics = Some(CameraIntrinsics::from_camera_info(&ci).map_err(|e| fmt_err(path, e.to_string()))?);
         }
-        match m.topic.as_str() {
-            "/camera/image_raw" if out.images.len() < max_images => {
-                let im: sensor_msgs::Image = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
-                out.images.push(Image::from_ros(&im).map_err(|e| fmt_err(path, e.to_string()))?);
-            }
-            "/camera/camera_info" if out.intrinsics.is_none() => {
-                let ci: sensor_msgs::CameraInfo = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
-                out.intrinsics =
-                    Some(CameraIntrinsics::from_camera_info(&ci).map_err(|e| fmt_err(path, e.to_string()))?);
-            }
-            _ => {}
-        }
-        let lidar_done = out.lidar.len().max(livox.len()) >= max_lidar_frames;
+        let lidar_done = lidar.is_none() || out.lidar.len() >= max_lidar_frames;
         if lidar_done && out.images.len() >= max_images && out.intrinsics.is_some() {
             break;
         }
-    }
-    if !livox.is_empty() {
-        out.lidar = livox;
     }
     Ok(out)
 }
@@ -796,5 +781,45 @@ mod tests {
                 .unwrap_err()
                 .to_string();
         assert!(e.contains("unit quaternion"), "{e}");
+    }
+
+    /// A recording with full frames on `lidar` (and, like an older run log, a downsampled copy on `/lidar/points`
+    /// when `with_preview`), one frame of `n` points every 0.1 s.
+    fn bag(path: &Path, lidar: &str, with_preview: bool) {
+        use msgs::{McapWriter, Stamp, topics};
+        let mut w = McapWriter::create(path).expect("create");
+        let full = w.add_topic::<sensor_msgs::PointCloud2>(lidar, topics::LIDAR.qos).expect("topic");
+        let preview = w.add(topics::LIDAR_LEGACY).expect("topic");
+        for k in 0..5i64 {
+            let t = Stamp(1_000_000_000 + k * 100_000_000);
+            let point = |i: usize| msgs::LidarPoint { x: 1.0 + i as f32, offset_ns: i as u32, ..Default::default() };
+            let f = LidarFrame { stamp: t, frame_id: msgs::frames::LIDAR.into(), points: (0..10).map(point).collect() };
+            w.write(full, t, &f.to_pointcloud2()).expect("write");
+            if with_preview {
+                let down = LidarFrame { points: f.points.iter().step_by(5).copied().collect(), ..f.clone() };
+                w.write(preview, t, &down.to_pointcloud2()).expect("write");
+            }
+        }
+        w.finish().expect("finish");
+    }
+
+    #[test]
+    fn read_bag_takes_the_full_frames_and_reads_a_cut_file() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let run_log = dir.path().join("run.mcap");
+        bag(&run_log, msgs::topics::LIDAR.name, true);
+        let d = read_bag(&run_log, 3, 0).expect("reads");
+        assert_eq!(d.lidar.len(), 3);
+        assert!(d.lidar.iter().all(|f| f.points.len() == 10), "the full frames, not the downsampled copy");
+        let old = dir.path().join("old.mcap");
+        bag(&old, msgs::topics::LIDAR_LEGACY.name, false);
+        assert_eq!(read_bag(&old, 10, 0).expect("reads").lidar.len(), 5, "an older recording's /lidar/points");
+        let bytes = std::fs::read(&run_log).expect("read");
+        let cut = dir.path().join("run.mcap.part");
+        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).expect("write");
+        assert!(read_bag(&cut, 10, 0).is_ok(), "a cut file reads up to its damage");
+        std::fs::write(&cut, b"no mcap here").expect("write");
+        let e = read_bag(&cut, 10, 0).expect_err("not MCAP").to_string();
+        assert!(e.contains("run.mcap.part") && e.contains("not an MCAP file"), "{e}");
     }
 }

@@ -6,9 +6,9 @@ use std::process::Command;
 
 use hil_sim::sensors::{RecordOptions, ScriptedMotion, SensorsConfig, World, record};
 use kinematics::RobotModel;
-use msgs::McapReader;
 use msgs::convert::{pose_from_ros, stamp_of};
 use msgs::ros::nav_msgs;
+use msgs::{Recording, topics};
 
 #[test]
 fn map_writes_ply_heldout_pngs_and_json() {
@@ -34,24 +34,23 @@ fn map_writes_ply_heldout_pngs_and_json() {
 
     // The truth as a TUM trajectory (what `humanoid slam odom` writes).
     let mut tum = String::from("# t x y z qx qy qz qw\n");
-    for m in McapReader::open(&bag).expect("opens") {
-        let m = m.expect("message");
-        if m.topic == "/ground_truth/odom" {
-            let o: nav_msgs::Odometry = m.decode().expect("odometry");
-            let p = pose_from_ros(&o.pose.pose);
-            let (t, q) = (p.translation.vector, p.rotation.coords);
-            tum.push_str(&format!(
-                "{:.9} {} {} {} {} {} {} {}\n",
-                stamp_of(&o.header).as_secs_f64(),
-                t.x,
-                t.y,
-                t.z,
-                q.x,
-                q.y,
-                q.z,
-                q.w
-            ));
-        }
+    let rec = Recording::open(&bag).expect("opens");
+    assert_eq!(rec.full_lidar_topic().map(|t| t.name), Some(topics::LIDAR.name), "full frames on /livox/lidar");
+    for m in rec.messages_on(&[topics::GROUND_TRUTH.name]).expect("reads") {
+        let o: nav_msgs::Odometry = m.decode().expect("odometry");
+        let p = pose_from_ros(&o.pose.pose);
+        let (t, q) = (p.translation.vector, p.rotation.coords);
+        tum.push_str(&format!(
+            "{:.9} {} {} {} {} {} {} {}\n",
+            stamp_of(&o.header).as_secs_f64(),
+            t.x,
+            t.y,
+            t.z,
+            q.x,
+            q.y,
+            q.z,
+            q.w
+        ));
     }
     let poses = dir.path().join("truth.tum");
     std::fs::write(&poses, tum).expect("tum");

@@ -6,8 +6,8 @@ use std::process::Command;
 
 use hil_sim::sensors::{ScriptedMotion, SensorsConfig, World, generate_lidar_imu, write_lidar_imu_mcap};
 use kinematics::RobotModel;
-use msgs::McapReader;
 use msgs::ros::{nav_msgs, tf2_msgs};
+use msgs::{Recording, frames, topics};
 
 #[test]
 fn odom_writes_tum_json_and_log() {
@@ -52,16 +52,17 @@ fn odom_writes_tum_json_and_log() {
     let tum = std::fs::read_to_string(&out).expect("tum");
     assert_eq!(tum.lines().count() as u64, frames);
     let (mut odom, mut tf) = (0, 0);
-    for m in McapReader::open(&log).expect("log opens") {
-        let m = m.expect("message");
+    let written = Recording::open(&log).expect("log opens");
+    assert!(written.is_complete());
+    for m in written.messages().expect("reads") {
         match m.topic.as_str() {
-            "/odom" => {
+            t if t == topics::ODOM.name => {
                 let o: nav_msgs::Odometry = m.decode().expect("odometry");
-                assert_eq!(o.child_frame_id.to_string(), "base");
+                assert_eq!(o.child_frame_id.to_string(), frames::BASE);
                 assert!(o.pose.covariance[0] > 0.0 && o.pose.covariance[35] > 0.0);
                 odom += 1;
             }
-            "/tf" => {
+            t if t == topics::TF.name => {
                 let t: tf2_msgs::TFMessage = m.decode().expect("tf");
                 assert_eq!(t.transforms.len(), 1);
                 tf += 1;

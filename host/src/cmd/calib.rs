@@ -25,8 +25,8 @@ pub struct LidarCameraArgs {
     /// Dense cloud in the LiDAR frame: PCD (ascii, binary, binary_compressed) or PLY, with x y z [intensity].
     #[arg(long, conflicts_with = "bag", required_unless_present = "bag")]
     cloud: Option<PathBuf>,
-    /// An MCAP recording: full LiDAR frames (/livox/lidar of a run log, else /lidar/points; the first --frames, static
-    /// sensor), /camera/image_raw, /camera/camera_info.
+    /// An MCAP recording (a cut one is read up to its damage): full LiDAR frames (/livox/lidar, an older
+    /// recording's /lidar/points; the first --frames, static sensor), /camera/image_raw, /camera/camera_info.
     #[arg(long)]
     bag: Option<PathBuf>,
     /// LiDAR frames to accumulate from --bag (a Mid-70 needs seconds: 20 frames = 2 s).
@@ -105,22 +105,22 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         let data =
             io::read_bag(bag, a.frames.max(1), usize::MAX).with_context(|| format!("--bag {}", bag.display()))?;
         if data.lidar.is_empty() {
-            bail!("--bag {}: no LiDAR frames on /livox/lidar or /lidar/points", bag.display());
+            let names: Vec<&str> = msgs::topics::LIDAR_FULL_FRAMES.iter().map(|t| t.name).collect();
+            bail!("--bag {}: no LiDAR frames on {}", bag.display(), names.join(" or "));
         }
         let cloud = Cloud::from_static_frames(&data.lidar);
         let end = data.lidar.last().map(|f| f.stamp).unwrap_or_default();
-        let image =
-            match &a.image {
-                Some(p) => io::read_image(p).context("--image")?,
-                None => data.images.iter().min_by_key(|im| (im.stamp.0 - end.0).abs()).cloned().with_context(|| {
-                    format!("--bag {}: no /camera/image_raw messages (or give --image)", bag.display())
-                })?,
-            };
+        let image = match &a.image {
+            Some(p) => io::read_image(p).context("--image")?,
+            None => data.images.iter().min_by_key(|im| (im.stamp.0 - end.0).abs()).cloned().with_context(|| {
+                format!("--bag {}: no {} messages (or give --image)", bag.display(), msgs::topics::CAMERA_IMAGE.name)
+            })?,
+        };
         let intrinsics = match &a.intrinsics {
             Some(p) => io::read_camera_yaml(p).context("--intrinsics")?,
-            None => data
-                .intrinsics
-                .with_context(|| format!("--bag {}: no /camera/camera_info (give --intrinsics)", bag.display()))?,
+            None => data.intrinsics.with_context(|| {
+                format!("--bag {}: no {} (give --intrinsics)", bag.display(), msgs::topics::CAMERA_INFO.name)
+            })?,
         };
         (cloud, image, intrinsics)
     } else {

@@ -7,14 +7,14 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use kinematics::RobotModel;
 use msgs::ros::{nav_msgs, sensor_msgs};
-use msgs::{ImuSample, LidarFrame, McapExtras, McapReader};
+use msgs::{ImuSample, LidarFrame, Recording, topics};
 use slam::lio::LioConfig;
 
 use crate::runtime::odometry::{self, Odometry};
 
 #[derive(Debug, clap::Args)]
 pub struct ReplayArgs {
-    /// A log of `humanoid run --mcap` (a `.part` file of a killed run works too, up to its last chunk).
+    /// A log of `humanoid run --mcap` (a `.part` file of a killed run works too, up to its damage).
     #[arg(value_name = "run.mcap")]
     pub recording: PathBuf,
     /// Odometry parameters to use instead of the ones the run attached.
@@ -41,7 +41,8 @@ struct ReplaySummary {
 }
 
 pub fn run(args: &ReplayArgs) -> Result<()> {
-    let extras = McapExtras::read(&args.recording)?;
+    let rec = Recording::open(&args.recording)?;
+    let extras = rec.extras()?;
     let robot = extras.attachment("config/robot.toml").context("the log has no config/robot.toml attachment")?;
     let model = RobotModel::from_toml_str(std::str::from_utf8(robot).context("config/robot.toml is not UTF-8")?)
         .context("the logged robot model")?;
@@ -54,34 +55,29 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
     let (mut imu_n, mut lidar_n) = (0u64, 0u64);
     let mut replayed = Vec::new();
     let mut logged = Vec::new();
-    let mut complete = true;
-    for m in McapReader::open(&args.recording)? {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                // A killed run's log ends inside a chunk: everything before it has been read.
-                tracing::warn!("{}: the log ends early: {e}", args.recording.display());
-                complete = false;
-                break;
-            }
-        };
+    // The run's own log: its full frames are on /livox/lidar.
+    let (imu, lidar, odom) = (topics::IMU.name, topics::LIDAR.name, topics::ODOM.name);
+    let mut reader = rec.messages_on(&[imu, lidar, odom])?;
+    for m in reader.by_ref() {
         match m.topic.as_str() {
-            "/imu/data" => {
+            t if t == imu => {
                 let s = ImuSample::from_ros(&m.decode::<sensor_msgs::Imu>()?);
                 odo.push_imu(&s);
                 imu_n += 1;
             }
-            "/livox/lidar" => {
+            t if t == lidar => {
                 let f = LidarFrame::from_pointcloud2(&m.decode::<sensor_msgs::PointCloud2>()?)?;
                 lidar_n += 1;
                 if let Some(p) = odo.push_lidar(&f) {
                     replayed.push(odometry::to_ros(&p));
                 }
             }
-            "/odom" => logged.push(m.decode::<nav_msgs::Odometry>()?),
+            t if t == odom => logged.push(m.decode::<nav_msgs::Odometry>()?),
             _ => {}
         }
     }
+    // A killed run's log ends at its damage (the reader has warned): everything before it has been read.
+    let complete = rec.is_complete() && !reader.ended_early();
     // A killed run may have logged the inputs of a pose whose own /odom message did not make it: compare the common part.
     let n = if complete { replayed.len().max(logged.len()) } else { replayed.len().min(logged.len()) };
     let mut identical = replayed.len() == logged.len() || !complete;

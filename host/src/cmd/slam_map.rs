@@ -6,7 +6,8 @@
 //! `T_world_camera = T_world_base · T_base_head(q_head) · T_head_camera`. `D_real` is the odometry's local map
 //! (`map_points_near`; with `--poses`, the last second of LiDAR frames put into the world at each point's time)
 //! projected into that camera. An image waits until a LiDAR frame ends after it, so the prior is interpolated, not
-//! extrapolated. Every n-th image is held out (tracked, not mapped) and rendered to `heldout/<stamp_ns>.png`.
+//! extrapolated. Every n-th image is held out (tracked, not mapped) and rendered to `heldout/<stamp_ns>.png`. A cut
+//! recording (a killed run's `.part`) is used up to its damage.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -17,15 +18,18 @@ use indicatif::{ProgressBar, ProgressStyle};
 use kinematics::{Joint, RobotModel};
 use msgs::convert::{pose_from_ros, stamp_of, transform_from_ros};
 use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
-use msgs::{CameraIntrinsics, Image, ImuSample, JointStateSample, LidarFrame, McapReader, Stamp, Trajectory};
+use msgs::{
+    CameraIntrinsics, Image, ImuSample, JointStateSample, LidarFrame, Recording, Stamp, Trajectory, frames, topics,
+};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
 use serde_json::{Value, json};
 use slam::gs::{Frame, GsConfig, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
 
 #[derive(Debug, clap::Args)]
 pub struct MapArgs {
-    /// The recording (MCAP, ROS 2 profile): /camera/image_raw, /camera/camera_info, /lidar/points, /imu/data,
-    /// /joint_states, /tf_static (and /ground_truth/odom, used only to report pose errors).
+    /// The recording (MCAP, ROS 2 profile): /camera/image_raw, /camera/camera_info, full LiDAR frames on
+    /// /livox/lidar (an older recording's /lidar/points), /imu/data, /joint_states, /tf_static (and
+    /// /ground_truth/odom, used only to report pose errors).
     #[arg(long)]
     bag: PathBuf,
     /// Output folder: map.ply, heldout/<stamp_ns>.png, summary.json.
@@ -79,7 +83,8 @@ struct BagInfo {
     images: usize,
 }
 
-fn scan_bag(path: &Path, model: &RobotModel) -> Result<BagInfo> {
+/// The first pass over the recording (it warns, once, when the file is cut; the second pass is quiet).
+fn scan_bag(rec: &Recording, model: &RobotModel) -> Result<BagInfo> {
     let mut info = BagInfo {
         intrinsics: CameraIntrinsics { width: 0, height: 0, fx: 0.0, fy: 0.0, cx: 0.0, cy: 0.0, distortion: [0.0; 5] },
         t_head_camera: model.t_head_camera(),
@@ -90,29 +95,35 @@ fn scan_bag(path: &Path, model: &RobotModel) -> Result<BagInfo> {
         images: 0,
     };
     let mut have_info = false;
-    let mut truth = Trajectory::new("world", "base");
-    for m in McapReader::open(path)? {
-        let m = m?;
+    let mut truth = Trajectory::new(frames::WORLD, frames::BASE);
+    let wanted = [
+        topics::CAMERA_INFO.name,
+        topics::CAMERA_IMAGE.name,
+        topics::TF_STATIC.name,
+        topics::JOINT_STATES.name,
+        topics::GROUND_TRUTH.name,
+    ];
+    for m in rec.messages_on(&wanted)? {
         match m.topic.as_str() {
-            "/camera/camera_info" if !have_info => {
+            t if t == topics::CAMERA_INFO.name && !have_info => {
                 let ci: sensor_msgs::CameraInfo = m.decode()?;
                 info.intrinsics = CameraIntrinsics::from_camera_info(&ci)?;
                 have_info = true;
             }
-            "/camera/image_raw" => info.images += 1,
-            "/tf_static" => {
+            t if t == topics::CAMERA_IMAGE.name => info.images += 1,
+            t if t == topics::TF_STATIC.name => {
                 let tf: tf2_msgs::TFMessage = m.decode()?;
                 for t in &tf.transforms {
                     let x = transform_from_ros(&t.transform);
                     match (t.header.frame_id.as_str(), t.child_frame_id.as_str()) {
-                        ("head", "camera") => info.t_head_camera = x,
-                        ("base", "lidar") => info.t_base_lidar = x,
-                        ("base", "imu") => info.t_base_imu = x,
+                        (frames::HEAD, frames::CAMERA) => info.t_head_camera = x,
+                        (frames::BASE, frames::LIDAR) => info.t_base_lidar = x,
+                        (frames::BASE, frames::IMU) => info.t_base_imu = x,
                         _ => {}
                     }
                 }
             }
-            "/joint_states" => {
+            t if t == topics::JOINT_STATES.name => {
                 let js = JointStateSample::from_ros(&m.decode::<sensor_msgs::JointState>()?)?;
                 if let (Some(p), Some(t)) =
                     (js.position_of(Joint::HeadPan.name()), js.position_of(Joint::HeadTilt.name()))
@@ -120,7 +131,7 @@ fn scan_bag(path: &Path, model: &RobotModel) -> Result<BagInfo> {
                     info.head.push((js.stamp, p, t));
                 }
             }
-            "/ground_truth/odom" => {
+            t if t == topics::GROUND_TRUTH.name => {
                 let o: nav_msgs::Odometry = m.decode()?;
                 truth.push(stamp_of(&o.header), pose_from_ros(&o.pose.pose));
             }
@@ -128,7 +139,7 @@ fn scan_bag(path: &Path, model: &RobotModel) -> Result<BagInfo> {
         }
     }
     if !have_info {
-        bail!("{}: no /camera/camera_info message", path.display());
+        bail!("{}: no {} message", rec.path().display(), topics::CAMERA_INFO.name);
     }
     info.head.sort_by_key(|h| h.0);
     info.truth = (!truth.is_empty()).then_some(truth);
@@ -152,7 +163,7 @@ fn head_at(head: &[(Stamp, f64, f64)], t: Stamp) -> (f64, f64) {
 /// A TUM trajectory (`t x y z qx qy qz qw`, seconds).
 fn read_tum(path: &Path) -> Result<Trajectory> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut tr = Trajectory::new("world", "base");
+    let mut tr = Trajectory::new(frames::WORLD, frames::BASE);
     for (n, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
@@ -225,8 +236,15 @@ fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
     (d.translation.vector.norm(), d.rotation.angle())
 }
 
-fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar) -> Result<Value> {
-    let model = RobotModel::load(&a.robot).with_context(|| format!("loading {}", a.robot.display()))?;
+/// The recording and what the first pass found in it, shared by the variants.
+struct Bag<'a> {
+    rec: &'a Recording,
+    info: &'a BagInfo,
+    model: &'a RobotModel,
+}
+
+fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar, bag: &Bag) -> Result<Value> {
+    let (model, info) = (bag.model, bag.info);
     let mut cfg = match &a.config {
         Some(p) => GsConfig::load(p)?,
         None if Path::new("config/gs.toml").exists() => GsConfig::load(Path::new("config/gs.toml"))?,
@@ -243,7 +261,6 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
     if !(a.scale > 0.0 && a.scale <= 4.0) {
         bail!("--scale {} must be in (0, 4]", a.scale);
     }
-    let info = scan_bag(&a.bag, &model)?;
     let camera = PinholeCamera::from_intrinsics(&info.intrinsics, a.scale);
     let mut slam = GsSlam::new(cfg.clone(), opts, Renderer::new(camera));
     let heldout_dir = out_dir.join("heldout");
@@ -263,7 +280,7 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
             Prior::Odometry(Box::new(slam::lio::Lio::new(lio_cfg, ext)?))
         }
     };
-    let mut odom = Trajectory::new("world", "base");
+    let mut odom = Trajectory::new(frames::WORLD, frames::BASE);
     let mut ms_odometry = Vec::new();
     let mut pending: VecDeque<Image> = VecDeque::new();
     let mut latest: Option<Stamp> = None;
@@ -331,19 +348,16 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
         Ok(())
     };
 
-    // Full frames: a run log's /livox/lidar (its /lidar/points is downsampled), else a dataset's /lidar/points.
-    let lidar_topic = msgs::McapSummary::read(&a.bag)
-        .ok()
-        .and_then(|s| crate::runtime::sensors::full_lidar_topic(&s))
-        .unwrap_or("/lidar/points");
+    // Full frames: /livox/lidar, else an older recording's /lidar/points.
+    let lidar_topic = bag.rec.full_lidar_topic().unwrap_or(topics::LIDAR).name;
+    let (imu, image) = (topics::IMU.name, topics::CAMERA_IMAGE.name);
     let t_start = Instant::now();
-    for m in McapReader::open(&a.bag)? {
+    for m in bag.rec.messages_on(&[imu, lidar_topic, image])?.quiet() {
         if acc.frames >= max_frames {
             break;
         }
-        let m = m?;
         match m.topic.as_str() {
-            "/imu/data" => {
+            t if t == imu => {
                 if let Prior::Odometry(lio) = &mut prior {
                     lio.push_imu(&ImuSample::from_ros(&m.decode::<sensor_msgs::Imu>()?));
                 }
@@ -388,7 +402,7 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar)
                     process(&img, &prior, &odom, &mut acc)?;
                 }
             }
-            "/camera/image_raw" => pending.push_back(Image::from_ros(&m.decode::<sensor_msgs::Image>()?)?),
+            t if t == image => pending.push_back(Image::from_ros(&m.decode::<sensor_msgs::Image>()?)?),
             _ => {}
         }
     }
@@ -475,6 +489,10 @@ pub fn run(a: &MapArgs) -> Result<()> {
     } else {
         vec![Variant::Full]
     };
+    let model = RobotModel::load(&a.robot).with_context(|| format!("loading {}", a.robot.display()))?;
+    let rec = Recording::open(&a.bag).with_context(|| format!("--bag {}", a.bag.display()))?;
+    let info = scan_bag(&rec, &model)?;
+    let bag = Bag { rec: &rec, info: &info, model: &model };
     let mut results = Vec::new();
     for v in &variants {
         let bar = if show { ProgressBar::new(0) } else { ProgressBar::hidden() };
@@ -488,11 +506,10 @@ pub fn run(a: &MapArgs) -> Result<()> {
         let dir =
             if a.ablations { a.out_dir.join(v.label().to_lowercase().replace(' ', "_")) } else { a.out_dir.clone() };
         if show {
-            let model = RobotModel::load(&a.robot).with_context(|| format!("loading {}", a.robot.display()))?;
-            let n = scan_bag(&a.bag, &model)?.images;
+            let n = info.images;
             bar.set_length(a.max_frames.map_or(n, |m| m.min(n)) as u64);
         }
-        let r = run_variant(a, *v, &dir, &bar)?;
+        let r = run_variant(a, *v, &dir, &bar, &bag)?;
         bar.finish_and_clear();
         results.push(r);
     }

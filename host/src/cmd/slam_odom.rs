@@ -1,6 +1,7 @@
-//! `humanoid slam odom`: the LiDAR-inertial odometry over a recording. Reads the full LiDAR frames (`/livox/lidar`
-//! of a `humanoid run` log, whose `/lidar/points` is downsampled; else `/lidar/points`), `/imu/data`,
-//! `/tf_static` (the LiDAR and IMU mounts; the robot model otherwise) and, when present, `/ground_truth/odom`; writes
+//! `humanoid slam odom`: the LiDAR-inertial odometry over a recording (a cut one, such as a killed run's
+//! `run.mcap.part`, up to its damage). Reads the full LiDAR frames (`/livox/lidar`; an older recording's
+//! `/lidar/points`), `/imu/data`, `/tf_static` (the LiDAR and IMU mounts; the robot model otherwise) and, when
+//! present, `/ground_truth/odom`; writes
 //! `T_world_base` at each LiDAR frame's end as TUM, optionally `/odom` and `/tf` into an MCAP log and a per-frame
 //! timing CSV, and prints a summary (JSON with `--json`) with ATE/RPE against the ground truth.
 
@@ -12,17 +13,11 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use msgs::convert::odometry;
 use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
-use msgs::{
-    ImuSample, LidarFrame, McapReader, McapSummary, McapWriter, Qos, Stamp, StampedTransform, Trajectory, frames,
-};
+use msgs::{ImuSample, LidarFrame, McapWriter, Recording, Stamp, StampedTransform, Trajectory, frames, topics};
 use nalgebra::Isometry3;
 use serde_json::json;
 use slam::eval::traj;
 use slam::lio::{Extrinsics, Lio, LioConfig, LioError};
-
-const TOPIC_IMU: &str = "/imu/data";
-const TOPIC_TF_STATIC: &str = "/tf_static";
-const TOPIC_TRUTH: &str = "/ground_truth/odom";
 
 #[derive(Debug, clap::Args)]
 pub struct OdomArgs {
@@ -82,13 +77,15 @@ fn load_config(args: &OdomArgs) -> Result<LioConfig> {
 
 pub fn run(args: &OdomArgs) -> Result<()> {
     let cfg = load_config(args)?;
-    let summary = McapSummary::read(&args.bag).with_context(|| format!("--bag {}", args.bag.display()))?;
-    let Some(lidar_topic) = crate::runtime::sensors::full_lidar_topic(&summary) else {
-        bail!("{}: no LiDAR frames on /livox/lidar or /lidar/points", args.bag.display());
+    let rec = Recording::open(&args.bag).with_context(|| format!("--bag {}", args.bag.display()))?;
+    let Some(lidar) = rec.full_lidar_topic() else {
+        let names: Vec<&str> = topics::LIDAR_FULL_FRAMES.iter().map(|t| t.name).collect();
+        bail!("{}: no LiDAR frames on {}", args.bag.display(), names.join(" or "));
     };
-    let n_lidar = summary.topic(lidar_topic).map_or(0, |t| t.message_count);
-    if summary.topic(TOPIC_IMU).is_none_or(|t| t.message_count == 0) {
-        bail!("{}: no {TOPIC_IMU} messages", args.bag.display());
+    let lidar_topic = lidar.name;
+    let n_lidar = rec.count(lidar_topic);
+    if rec.count(topics::IMU.name) == 0 {
+        bail!("{}: no {} messages", args.bag.display(), topics::IMU.name);
     }
     let show = !args.json && std::io::stderr().is_terminal();
     let bar = if show { ProgressBar::new(n_lidar) } else { ProgressBar::hidden() };
@@ -101,8 +98,8 @@ pub fn run(args: &OdomArgs) -> Result<()> {
         Some(path) => {
             let tmp = tmp_path(path);
             let mut w = McapWriter::create(&tmp).with_context(|| format!("--mcap {}", path.display()))?;
-            let odom = w.add_topic::<nav_msgs::Odometry>("/odom", Qos::Reliable)?;
-            let tf = w.add_topic::<tf2_msgs::TFMessage>("/tf", Qos::Reliable)?;
+            let odom = w.add(topics::ODOM)?;
+            let tf = w.add(topics::TF)?;
             Some(Log { path: path.clone(), tmp, w, odom, tf })
         }
         None => None,
@@ -118,11 +115,11 @@ pub fn run(args: &OdomArgs) -> Result<()> {
     let mut skip_reasons: BTreeMap<String, u64> = BTreeMap::new();
     let (mut degenerate, mut initializing, mut bad_messages) = (0u64, 0u64, 0u64);
 
-    let reader = McapReader::open(&args.bag)?;
-    for msg in reader {
-        let msg = msg.with_context(|| format!("reading {}", args.bag.display()))?;
+    let (imu, tf_static, truth_topic) = (topics::IMU.name, topics::TF_STATIC.name, topics::GROUND_TRUTH.name);
+    let mut reader = rec.messages_on(&[imu, lidar_topic, tf_static, truth_topic])?;
+    for msg in reader.by_ref() {
         match msg.topic.as_str() {
-            TOPIC_TF_STATIC => {
+            t if t == tf_static => {
                 let tf: tf2_msgs::TFMessage = msg.decode()?;
                 for t in &tf.transforms {
                     let st = StampedTransform::from_ros(t);
@@ -133,11 +130,11 @@ pub fn run(args: &OdomArgs) -> Result<()> {
                     }
                 }
             }
-            TOPIC_TRUTH => {
+            t if t == truth_topic => {
                 let o: nav_msgs::Odometry = msg.decode()?;
                 truth.push(msgs::convert::stamp_of(&o.header), msgs::convert::pose_from_ros(&o.pose.pose));
             }
-            t if t == TOPIC_IMU || t == lidar_topic => {
+            t if t == imu || t == lidar_topic => {
                 if lio.is_none() {
                     let ext = match (t_base_imu, t_base_lidar) {
                         (Some(i), Some(l)) => Extrinsics { t_base_imu: i, t_base_lidar: l },
@@ -152,12 +149,12 @@ pub fn run(args: &OdomArgs) -> Result<()> {
                     lio = Some(Lio::new(cfg.clone(), ext)?);
                 }
                 let Some(l) = lio.as_mut() else { continue };
-                if msg.topic == TOPIC_IMU {
+                if msg.topic == imu {
                     match msg.decode::<sensor_msgs::Imu>() {
                         Ok(m) => l.push_imu(&ImuSample::from_ros(&m)),
                         Err(e) => {
                             bad_messages += 1;
-                            tracing::warn!("{TOPIC_IMU} message {} undecodable: {e}", msg.sequence);
+                            tracing::warn!("{imu} message {} undecodable: {e}", msg.sequence);
                         }
                     }
                     continue;
@@ -227,6 +224,8 @@ pub fn run(args: &OdomArgs) -> Result<()> {
         }
     }
     bar.finish_and_clear();
+    // A cut recording (a killed run's .part) has been read up to its damage; the reader has said so.
+    let bag_damage = reader.damage().map(|d| d.to_string());
 
     if est.is_empty() {
         bail!("no odometry output: {initializing} frames while initializing, {} skipped", skipped.len());
@@ -249,6 +248,9 @@ pub fn run(args: &OdomArgs) -> Result<()> {
         "out": args.out.display().to_string(),
         "frames": est.len(),
         "frames_in_bag": n_lidar,
+        "lidar_topic": lidar_topic,
+        "bag_complete": rec.is_complete() && bag_damage.is_none(),
+        "bag_damage": bag_damage,
         "frames_initializing": initializing,
         "frames_skipped": skipped.len(),
         "skipped": skipped,

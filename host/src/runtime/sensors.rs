@@ -6,13 +6,12 @@
 //! before a LiDAR frame ending at the same time) — whatever the thread timing, the sequence is the same, so the
 //! odometry fed from it, and its replay from the log, are deterministic.
 //!
-//! Or the recorded sensors of an MCAP file ([`BagSensors`]: a `humanoid sim record` dataset, a previous run's log,
-//! a recording of the real robot) played against the run's clock: the stamps are shifted onto the run's time line
-//! and each message leaves when the loop's clock passes it. Both feeds sit behind [`SensorFeed`].
+//! Or the recorded sensors of an MCAP file ([`BagSensors`]: a `humanoid sim record` dataset, a previous run's log
+//! (a killed run's `.part` too, up to its damage), a recording of the real robot) played against the run's clock:
+//! the stamps are shifted onto the run's time line and each message leaves when the loop's clock passes it. Both
+//! feeds sit behind [`SensorFeed`].
 
 use std::collections::{BTreeMap, VecDeque};
-use std::fs::File;
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -21,8 +20,8 @@ use hil_sim::sensors::{HeadCamera, Imu, Mid70, MotionSource, Scene, SensorsConfi
 use kinematics::{Joint, JointVector, RobotModel};
 use msgs::ros::sensor_msgs;
 use msgs::{
-    CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, McapReader, McapSummary, Stamp,
-    frames,
+    CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, Messages, Recording, Stamp,
+    frames, topics,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
@@ -323,22 +322,10 @@ impl SensorFeed for SensorSim {
     }
 }
 
-/// The LiDAR topics a recording may carry full frames on, in order of preference: the runtime's log (Livox driver
-/// name; its `/lidar/points` is downsampled), then `humanoid sim record`'s datasets.
-pub const LIDAR_TOPICS: [&str; 2] = ["/livox/lidar", "/lidar/points"];
-pub const IMU_TOPIC: &str = "/imu/data";
-pub const IMAGE_TOPIC: &str = "/camera/image_raw";
-pub const CAMERA_INFO_TOPIC: &str = "/camera/camera_info";
-
-/// The topic of a recording's full LiDAR frames ([`LIDAR_TOPICS`]), `None` when it has none.
-pub fn full_lidar_topic(summary: &McapSummary) -> Option<&'static str> {
-    LIDAR_TOPICS.into_iter().find(|t| summary.topic(t).is_some_and(|t| t.message_count > 0))
-}
-
 /// Recorded IMU samples and LiDAR frames played against the run's clock.
 pub struct BagSensors {
     path: PathBuf,
-    reader: Option<McapReader<BufReader<File>>>,
+    reader: Option<Messages>,
     lidar_topic: &'static str,
     /// Run time = recording time + offset; fixed at the first tick.
     offset_ns: Option<i64>,
@@ -372,46 +359,50 @@ impl BagSensors {
         if !(start_s.is_finite() && start_s >= 0.0) {
             bail!("--sensors-start {start_s}: must be ≥ 0 seconds");
         }
-        let summary = McapSummary::read(path)
+        let rec = Recording::open(path)
             .with_context(|| format!("--sensors-from {}: not a readable MCAP recording", path.display()))?;
-        let count = |t: &str| summary.topic(t).map_or(0, |t| t.message_count);
-        let topics = || summary.topics.iter().map(|t| t.topic.as_str()).collect::<Vec<_>>().join(", ");
-        let Some(lidar_topic) = full_lidar_topic(&summary) else {
+        let count = |t: &str| rec.count(t);
+        let topics = || rec.topics().iter().map(|t| t.topic.as_str()).collect::<Vec<_>>().join(", ");
+        let Some(lidar) = rec.full_lidar_topic() else {
+            let names: Vec<&str> = topics::LIDAR_FULL_FRAMES.iter().map(|t| t.name).collect();
             bail!(
                 "--sensors-from {}: no LiDAR frames on {} (topics: {})",
                 path.display(),
-                LIDAR_TOPICS.join(" or "),
+                names.join(" or "),
                 topics()
             );
         };
-        if count(IMU_TOPIC) == 0 {
-            bail!("--sensors-from {}: no IMU samples on {IMU_TOPIC} (topics: {})", path.display(), topics());
+        let lidar_topic = lidar.name;
+        if count(topics::IMU.name) == 0 {
+            bail!("--sensors-from {}: no IMU samples on {} (topics: {})", path.display(), topics::IMU.name, topics());
         }
-        for (t, want) in [(lidar_topic, "sensor_msgs/msg/PointCloud2"), (IMU_TOPIC, "sensor_msgs/msg/Imu")] {
-            let found = summary.topic(t).map(|x| x.schema_name.as_str()).unwrap_or_default();
+        for (t, want) in [(lidar.spec(), lidar.spec().type_name), (topics::IMU.spec(), topics::IMU.spec().type_name)] {
+            let found = rec.topic(t.name).map(|x| x.schema_name.as_str()).unwrap_or_default();
             if found != want {
-                bail!("--sensors-from {}: {t} is {found:?}, expected {want}", path.display());
+                bail!("--sensors-from {}: {} is {found:?}, expected {want}", path.display(), t.name);
             }
         }
-        if camera && (count(IMAGE_TOPIC) == 0 || count(CAMERA_INFO_TOPIC) == 0) {
+        let (image, info) = (topics::CAMERA_IMAGE.name, topics::CAMERA_INFO.name);
+        if camera && (count(image) == 0 || count(info) == 0) {
             bail!(
-                "--sensors-from {}: the camera is asked for (gs.enabled) but there is no {IMAGE_TOPIC} with \
-                 {CAMERA_INFO_TOPIC} (topics: {})",
+                "--sensors-from {}: the camera is asked for (gs.enabled) but there is no {image} with {info} \
+                 (topics: {})",
                 path.display(),
                 topics()
             );
         }
-        let span = summary.end.secs_since(summary.start);
+        let span = rec.end().secs_since(rec.start());
         if start_s >= span {
             bail!("--sensors-start {start_s}: the recording {} is only {span:.1} s long", path.display());
         }
-        let reader = McapReader::open(path).with_context(|| format!("--sensors-from {}", path.display()))?;
+        let wanted = [topics::IMU.name, lidar_topic, image, info, topics::JOINT_STATES.name];
+        let reader = rec.messages_on(&wanted).with_context(|| format!("--sensors-from {}", path.display()))?;
         Ok(BagSensors {
             path: path.to_path_buf(),
             reader: Some(reader),
             lidar_topic,
             offset_ns: None,
-            from: summary.start.add_secs(start_s),
+            from: rec.start().add_secs(start_s),
             read_ahead_ns: 500_000_000,
             pending: BTreeMap::new(),
             read_to_ns: i64::MIN,
@@ -446,37 +437,32 @@ impl BagSensors {
     fn read_until(&mut self, until: i64, offset: i64) {
         while self.read_to_ns <= until {
             let Some(reader) = self.reader.as_mut() else { return };
-            let m = match reader.next() {
-                None => {
-                    self.reader = None;
+            let Some(m) = reader.next() else {
+                // A cut-off recording (a killed run's .part) ends at its damage, with a warning: everything before
+                // it has been read.
+                self.ended_early = reader.damage().map(|d| d.to_string());
+                if self.ended_early.is_none() {
                     tracing::info!("{}: the recording's sensors end here", self.path.display());
-                    return;
                 }
-                Some(Err(e)) => {
-                    // A cut-off recording (a killed run's .part): everything before the cut has been read.
-                    tracing::warn!("{}: the recording ends early: {e}", self.path.display());
-                    self.ended_early = Some(e.to_string());
-                    self.reader = None;
-                    return;
-                }
-                Some(Ok(m)) => m,
+                self.reader = None;
+                return;
             };
             if m.log_time >= self.from {
                 self.read_to_ns = self.read_to_ns.max(m.log_time.nanos() + offset);
             }
-            let event = if m.topic == IMU_TOPIC {
+            let event = if m.topic == topics::IMU.name {
                 match m.decode::<sensor_msgs::Imu>() {
                     Ok(r) => {
                         let mut s = ImuSample::from_ros(&r);
                         s.stamp = s.stamp.add_nanos(offset);
                         if !(s.angular_velocity.iter().chain(s.linear_acceleration.iter())).all(|v| v.is_finite()) {
-                            self.bad_message(format!("{IMU_TOPIC} #{}: non-finite reading", m.sequence));
+                            self.bad_message(format!("{} #{}: non-finite reading", m.topic, m.sequence));
                             continue;
                         }
                         Some((s.stamp.nanos(), 0u8, SensorEvent::Imu(s)))
                     }
                     Err(e) => {
-                        self.bad_message(format!("{IMU_TOPIC} #{}: {e}", m.sequence));
+                        self.bad_message(format!("{} #{}: {e}", m.topic, m.sequence));
                         None
                     }
                 }
@@ -496,17 +482,17 @@ impl BagSensors {
                         None
                     }
                 }
-            } else if self.camera && m.topic == CAMERA_INFO_TOPIC {
+            } else if self.camera && m.topic == topics::CAMERA_INFO.name {
                 match m
                     .decode::<sensor_msgs::CameraInfo>()
                     .map_err(|e| e.to_string())
                     .and_then(|c| CameraIntrinsics::from_camera_info(&c).map_err(|e| e.to_string()))
                 {
                     Ok(k) => self.intrinsics = Some(k),
-                    Err(e) => self.bad_message(format!("{CAMERA_INFO_TOPIC} #{}: {e}", m.sequence)),
+                    Err(e) => self.bad_message(format!("{} #{}: {e}", m.topic, m.sequence)),
                 }
                 self.orphan.take().and_then(|image| self.place(image, m.sequence))
-            } else if self.camera && m.topic == "/joint_states" {
+            } else if self.camera && m.topic == topics::JOINT_STATES.name {
                 // The recorded head: where the camera looked (the run's own head is not the recording's).
                 if let Ok(js) = m
                     .decode::<sensor_msgs::JointState>()
@@ -518,7 +504,7 @@ impl BagSensors {
                     self.head = (p, t);
                 }
                 None
-            } else if self.camera && m.topic == IMAGE_TOPIC {
+            } else if self.camera && m.topic == topics::CAMERA_IMAGE.name {
                 let shot = m
                     .decode::<sensor_msgs::Image>()
                     .map_err(|e| e.to_string())
@@ -535,7 +521,7 @@ impl BagSensors {
                         }
                     }
                     Err(e) => {
-                        self.bad_message(format!("{IMAGE_TOPIC} #{}: {e}", m.sequence));
+                        self.bad_message(format!("{} #{}: {e}", m.topic, m.sequence));
                         None
                     }
                 }
@@ -560,8 +546,12 @@ impl BagSensors {
         let k = self.intrinsics?;
         if image.width != k.width || image.height != k.height {
             let why = format!(
-                "{IMAGE_TOPIC} #{sequence}: {}×{} but the camera_info says {}×{}",
-                image.width, image.height, k.width, k.height
+                "{} #{sequence}: {}×{} but the camera_info says {}×{}",
+                topics::CAMERA_IMAGE.name,
+                image.width,
+                image.height,
+                k.width,
+                k.height
             );
             self.bad_message(why);
             return None;
