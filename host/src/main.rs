@@ -34,6 +34,8 @@ enum Command {
     Run(cmd::run::RunArgs),
     /// Re-run the estimators from a run's MCAP log.
     Replay(cmd::replay::ReplayArgs),
+    /// Recordings as files: what one holds, and a cut one (a killed run's .part) rewritten as complete.
+    Log(cmd::log::LogArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -58,6 +60,7 @@ fn main() -> std::process::ExitCode {
         Command::Calib(a) => cmd::calib::run(a),
         Command::Run(a) => cmd::run::run(a),
         Command::Replay(a) => cmd::replay::run(a),
+        Command::Log(a) => cmd::log::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

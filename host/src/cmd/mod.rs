@@ -1,5 +1,6 @@
 //! One module per top-level subcommand.
 pub mod calib;
+pub mod log;
 pub mod model;
 pub mod replay;
 pub mod run;
