@@ -28,6 +28,8 @@ pub mod error;
 #[cfg(feature = "std")]
 pub mod ops;
 #[cfg(feature = "std")]
+pub mod rt;
+#[cfg(feature = "std")]
 pub mod tokio_bus;
 #[cfg(feature = "std")]
 pub mod transport;
