@@ -20,7 +20,7 @@ pub mod servo;
 pub mod simtime;
 
 pub use bus::{BusFaults, Capture, ServoFaults, SimBus, SimBusConfig};
-pub use link::{PtyServer, SharedBus, SimTransport};
+pub use link::{BurstRecord, PtyLog, PtyOptions, PtyServer, PtyTiming, SharedBus, SimTransport};
 #[cfg(feature = "physics")]
 pub use physics::{PhysicsConfig, PhysicsRobot, PhysicsTransport, SharedRobot};
 pub use simtime::{SimTimeHost, SimTimeTransport};
