@@ -1,10 +1,10 @@
 //! The driver against the simulated bus: every operation, in-process and through a pseudo-terminal with the real
 //! `serialport` code; every injected fault gives the right typed error and leaves the other servos' results intact.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use hil_sim::servo::ServoParams;
-use hil_sim::{PtyServer, ServoFaults, SharedBus, SimBusConfig, SimTransport, link::lock};
+use hil_sim::{PtyOptions, PtyServer, ServoFaults, SharedBus, SimBusConfig, SimTransport, link::lock};
 use servo_ctl::table::reg;
 use servo_ctl::{
     Bus, BusConfig, Goal, SerialTransport, ServoBus, ServoError, ServoOps, StateFields, StatusBits, TorqueMode,
@@ -345,4 +345,256 @@ fn transports_report_port_errors_clearly() {
     assert!(msg.contains("/dev/definitely-not-here") && msg.contains("no such"), "{msg}");
     let t = SimTransport::new(sim(1, false));
     assert_eq!(t.describe(), "sim");
+}
+
+/// The driver's side of the timeline: a transport that notes when each write went out and each read came back.
+struct Recorder {
+    inner: SerialTransport,
+    cycle: u32,
+    writes: Vec<(Instant, usize, u32)>,
+    /// (returned, bytes, deadline, index of the write before it)
+    reads: Vec<(Instant, usize, Instant, usize)>,
+}
+
+impl Transport for Recorder {
+    fn write_all(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.writes.push((Instant::now(), bytes.len(), self.cycle));
+        self.inner.write_all(bytes)
+    }
+    fn read(&mut self, buf: &mut [u8], deadline: Instant) -> std::io::Result<usize> {
+        let n = self.inner.read(buf, deadline)?;
+        self.reads.push((Instant::now(), n, deadline, self.writes.len().wrapping_sub(1)));
+        Ok(n)
+    }
+    fn discard_input(&mut self) -> std::io::Result<()> {
+        self.inner.discard_input()
+    }
+    fn baud(&self) -> u32 {
+        self.inner.baud()
+    }
+    fn set_baud(&mut self, baud: u32) -> std::io::Result<()> {
+        self.inner.set_baud(baud)
+    }
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
+}
+
+/// A SYNC_READ that timed out, and where its time went, measured on the driver's and the twin's timelines. Its
+/// deadline is a perfect wire's completion plus the adapter latency and the margin (1.5 ms); it timed out because
+/// these delays together used that up.
+#[derive(Debug)]
+#[allow(dead_code)] // the fields are read through Debug, in the failure messages
+struct TimedOut {
+    cycle: u32,
+    /// The twin's reply was due this much later than a perfect wire's completion: the request's bytes reaching the
+    /// twin late (`request`: the kernel's pty delivery) or the servos still answering an earlier, late request.
+    upstream: Duration,
+    request: Duration,
+    /// The reply went out this late after it was due (the twin's own account), of which the machine held the twin's
+    /// thread `held`.
+    twin: Duration,
+    held: Duration,
+    /// The reply reached the driver this long after it went out, or had not by the deadline (the kernel's pty
+    /// delivery and the driver's wake-up).
+    reply: Duration,
+}
+
+/// Lines the driver's timeline up with the twin's: every SYNC_READ that timed out, with its measured delays; `None`
+/// for one whose reply the twin never scheduled.
+fn timed_out_transactions(rec: &Recorder, log: &hil_sim::PtyLog, cfg: &BusConfig) -> Vec<Option<TimedOut>> {
+    // The pty keeps the order of the bytes: the twin has all of a write once it has taken in as many bytes.
+    let mut taken = log.received.iter().scan(0usize, |sum, &(at, n)| {
+        *sum += n;
+        Some((at, *sum))
+    });
+    let mut written = 0usize;
+    let mut out = Vec::new();
+    let mut current = None;
+    for (i, &(at, n, cycle)) in rec.writes.iter().enumerate() {
+        written += n;
+        while current.is_none_or(|(_, sum)| sum < written) {
+            current = taken.next();
+            if current.is_none() {
+                break;
+            }
+        }
+        let Some((got, _)) = current else { break };
+        // The transaction's own reads share its deadline (the drain before the next one has others).
+        let reads: Vec<_> = rec.reads.iter().filter(|r| r.3 == i).collect();
+        let Some(&&(_, _, deadline, _)) = reads.first() else { continue };
+        let own: Vec<_> = reads.iter().filter(|r| r.2 == deadline).collect();
+        if own.last().is_none_or(|r| r.1 > 0) {
+            continue;
+        }
+        let perfect = deadline - cfg.latency - cfg.margin;
+        // Its reply: the first burst due after the request was in, and no sooner than a perfect wire allows (an
+        // earlier one is a late reply to an earlier request).
+        let soonest = perfect.checked_sub(Duration::from_micros(20)).unwrap_or(perfect);
+        let Some(b) = log.bursts.iter().find(|b| b.due >= got && b.due >= soonest) else {
+            out.push(None);
+            continue;
+        };
+        // Sent before the deadline: the driver had nothing by then, or got it at the first read after.
+        let arrived = own.iter().find(|r| r.1 > 0 && r.0 >= b.sent).map_or(deadline, |r| r.0);
+        out.push(Some(TimedOut {
+            cycle,
+            upstream: b.due.saturating_duration_since(perfect),
+            request: got.saturating_duration_since(at),
+            twin: b.late,
+            held: b.held,
+            reply: arrived.saturating_duration_since(b.sent),
+        }));
+    }
+    out
+}
+
+/// What [`cycles_under_load`] saw.
+struct LoadedRun {
+    client: std::io::Result<()>,
+    /// Cycles with a servo's result an error (and whether only as `DuplicateId`), and the errors other than timeouts.
+    failed_cycles: Vec<(u32, bool)>,
+    other_errors: Vec<ServoError>,
+    timed_out: Vec<Option<TimedOut>>,
+    twin: hil_sim::PtyTiming,
+    seen: String,
+}
+
+/// `cycles` of the walking cycle of `humanoid servo bench` (18 goals out, 18 states in, return delay 0) against the
+/// paced twin on a pty, while normal-priority threads keep every CPU busy and the client thread asks for SCHED_FIFO.
+/// The driver keeps the robot's timeouts (1 ms adapter latency + 0.5 ms margin beyond the wire).
+fn cycles_under_load(cycles: u32, twin: PtyOptions) -> LoadedRun {
+    use servo_ctl::rt::{CONTROL_PRIORITY, promote_current_thread};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let cpus = std::thread::available_parallelism().map_or(2, |n| n.get());
+    // Started before anything is promoted: they keep normal scheduling.
+    let hogs: Vec<_> = (0..cpus + 1)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    std::hint::spin_loop();
+                }
+            })
+        })
+        .collect();
+    let shared = hil_sim::shared_bus(
+        &SimBusConfig { servos: 18, pacing: true, return_delay_us: Some(0), ..SimBusConfig::default() },
+        &ServoParams::default(),
+    );
+    let server = PtyServer::spawn_with(shared, PtyOptions { log: true, ..twin }).expect("pty");
+    let path = server.path().to_str().unwrap().to_string();
+    let cfg = BusConfig { return_delay: Duration::ZERO, ..BusConfig::default() };
+    let client = std::thread::spawn(move || {
+        // Like a control loop, the thread that times the bus asks for SCHED_FIFO (on a thread of its own, so the
+        // harness's threads keep their policy).
+        let promoted = promote_current_thread(CONTROL_PRIORITY);
+        let port = SerialTransport::open(&path, 1_000_000).expect("open pty");
+        let rec = Recorder { inner: port, cycle: 0, writes: Vec::new(), reads: Vec::new() };
+        let mut bus = Bus::new(rec, cfg);
+        let (mut failed_cycles, mut other_errors) = (Vec::new(), Vec::new());
+        for k in 0..cycles {
+            bus.transport_mut().cycle = k;
+            let goals: Vec<Goal> =
+                IDS.iter().map(|&id| Goal::position(id, 2000 + (k as i32 * 7 + id as i32) % 100)).collect();
+            bus.sync_write_goals(&goals).expect("sync write");
+            let states = bus.sync_read_state(&IDS, StateFields::Motion).expect("sync read");
+            let errors: Vec<_> = states.into_iter().filter_map(|(_, r)| r.err()).collect();
+            if !errors.is_empty() {
+                failed_cycles.push((k, errors.iter().all(|e| matches!(e, ServoError::DuplicateId { .. }))));
+            }
+            other_errors.extend(errors.into_iter().filter(|e| !matches!(e, ServoError::Timeout { .. })));
+        }
+        (promoted, failed_cycles, other_errors, bus.into_transport())
+    });
+    let (client, failed_cycles, other_errors, rec) = client.join().expect("client thread");
+    stop.store(true, Ordering::Relaxed);
+    for h in hogs {
+        h.join().unwrap();
+    }
+    let log = server.log();
+    let twin = server.stop().expect("twin");
+    let timed_out = timed_out_transactions(&rec, &log, &cfg);
+    let summary = format!(
+        "{cycles} cycles under {} busy threads: {} failed, {} SYNC_READs timed out ({} with the request reaching the \
+         twin later than the margin); twin: {} bursts, {} later than {} µs ({} of its own doing), worst {} \
+         µs, its thread held up to {} µs, realtime {}; client realtime {}",
+        cpus + 1,
+        failed_cycles.len(),
+        timed_out.len(),
+        timed_out.iter().flatten().filter(|t| t.request > cfg.margin).count(),
+        twin.bursts,
+        twin.late_bursts,
+        twin.threshold_us,
+        twin.late_own_bursts,
+        twin.max_late_us,
+        twin.max_held_us,
+        twin.realtime,
+        client.is_ok()
+    );
+    // The figures, for `cargo test -- --nocapture`.
+    eprintln!("{summary}");
+    let seen = format!("{summary}; timed out: {timed_out:?}");
+    assert_eq!(twin.bursts, log.bursts.len() as u64, "{seen}");
+    assert!(twin.bursts >= cycles as u64, "the twin must account for every reply it sent: {seen}");
+    LoadedRun { client, failed_cycles, other_errors, timed_out, twin, seen }
+}
+
+/// (a) Every failure is accounted for: a cycle failed with a timeout had a SYNC_READ time out in it, and one that got
+/// two answers from a servo (`DuplicateId`) took the late reply of a SYNC_READ timed out before, each late reply once;
+/// every SYNC_READ that timed out has its reply in the twin's
+/// log, so its time is accounted for on both timelines.
+fn assert_every_failure_is_accounted_for(r: &LoadedRun) {
+    let seen = &r.seen;
+    for e in &r.other_errors {
+        assert!(matches!(e, ServoError::DuplicateId { .. }), "a late reply cannot cause {e:?}: {seen}");
+    }
+    assert!(r.timed_out.iter().all(Option::is_some), "a SYNC_READ timed out that the twin never answered: {seen}");
+    let timed_out: Vec<_> = r.timed_out.iter().flatten().collect();
+    let mut late_replies_used = 0;
+    for &(k, duplicates_only) in &r.failed_cycles {
+        if duplicates_only {
+            late_replies_used += 1;
+            assert!(
+                timed_out.iter().filter(|t| t.cycle <= k).count() >= late_replies_used,
+                "cycle {k} got two answers with no late reply left to explain them: {seen}"
+            );
+        } else {
+            assert!(timed_out.iter().any(|t| t.cycle == k), "cycle {k} failed with no SYNC_READ timed out: {seen}");
+        }
+    }
+}
+
+#[test]
+fn the_pty_twin_keeps_the_wire_timing_under_cpu_load() {
+    use servo_ctl::rt::HOW_TO_GRANT;
+    // Twin and client under SCHED_FIFO (the twin's default).
+    let r = cycles_under_load(400, PtyOptions::default());
+    // Without SCHED_FIFO the client's own late wake-ups are timeouts, and this load is not survivable at the driver's
+    // timeouts: say so, and how to grant it.
+    assert!(
+        r.twin.realtime && r.client.is_ok(),
+        "SCHED_FIFO was refused (twin: {}; client: {}), so the simulated bus and the driver cannot keep the wire's \
+         timing under CPU load here; {HOW_TO_GRANT}. {}",
+        if r.twin.realtime { "granted" } else { "refused" },
+        r.client.as_ref().err().map_or_else(|| "granted".to_string(), |e| format!("refused, {}", e.kind())),
+        r.seen
+    );
+    // (b) With SCHED_FIFO the busy threads cannot take the CPU from the twin or the driver. Zero failures and zero
+    // late bursts are not asserted: two things no thread of ours can be promoted past still hold bytes up now and
+    // then, and both are measured. A kernel that does not preempt itself (`preempt=none`, as on the 2-core VM this
+    // was written on) makes even a real-time thread wait for other processes' kernel work (the twin's `held`), and
+    // the kernel's worker thread that moves every byte across a pty (normal priority; it moves a USB adapter's input
+    // too) sometimes holds a request for milliseconds (`request`). Those SYNC_READs time out, refused as they must
+    // be, and the accounting says where each was held. `cargo test -- --nocapture` prints the figures.
+    assert_every_failure_is_accounted_for(&r);
+
+    // The twin left under normal scheduling (as where SCHED_FIFO is refused) is late under the same load; its account
+    // must still explain every timeout the driver reports.
+    let r = cycles_under_load(400, PtyOptions { realtime_priority: None, ..PtyOptions::default() });
+    assert!(!r.twin.realtime);
+    assert_every_failure_is_accounted_for(&r);
 }
