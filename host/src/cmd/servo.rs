@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use hil_sim::servo::ServoParams;
-use hil_sim::{PtyServer, ServoFaults, SimBusConfig, SimTransport};
+use hil_sim::{PtyOptions, PtyServer, PtyTiming, ServoFaults, SimBusConfig, SimTransport};
 use servo_ctl::table::{self, Register};
 use servo_ctl::{Bus, BusConfig, Goal, SerialTransport, ServoBus, ServoError, ServoOps, StateFields, TorqueMode};
 
@@ -160,6 +160,10 @@ pub enum ServoCommand {
         /// Simulator without wire pacing: measures the host's own cost per cycle.
         #[arg(long)]
         no_pacing: bool,
+        /// Leave the simulator's thread and the bench's own under normal scheduling (by default both ask for
+        /// SCHED_FIFO, so the bench measures the bus, not the scheduler); shows what CPU load costs them.
+        #[arg(long)]
+        no_realtime: bool,
         #[arg(long)]
         json: bool,
     },
@@ -296,7 +300,9 @@ pub fn run(a: &ServoArgs) -> Result<()> {
             print_registers();
             Ok(())
         }
-        ServoCommand::Bench { servos, cycles, no_pacing, json } => bench(&a.conn, *servos, *cycles, !*no_pacing, *json),
+        ServoCommand::Bench { servos, cycles, no_pacing, no_realtime, json } => {
+            bench(&a.conn, *servos, *cycles, !*no_pacing, !*no_realtime, *json)
+        }
         ServoCommand::Sim { pty: _, servos, no_pacing, fault, duration } => {
             sim_serve(&a.conn, *servos, !*no_pacing, fault, *duration)
         }
@@ -715,8 +721,40 @@ fn sim_serve(c: &Connection, servos: u8, pacing: bool, faults: &[String], durati
             s.store(true, Ordering::SeqCst);
         });
     }
-    server.run_until(&stop).context("simulated bus stopped with an error")?;
+    let timing = server.run_until(&stop).context("simulated bus stopped with an error")?;
+    // A client whose test tripped on a timeout needs to know whether the twin or its own code was late.
+    eprintln!("{}", describe_twin_timing(&timing));
     Ok(())
+}
+
+/// The pty twin's account of its timing, in one line for a person.
+fn describe_twin_timing(t: &PtyTiming) -> String {
+    let sched = if t.realtime { "SCHED_FIFO" } else { "normal scheduling" };
+    let mut line = format!(
+        "simulated robot: {} reply bursts sent under {sched}, {} of them later than {} µs after due (worst {} µs)",
+        t.bursts, t.late_bursts, t.threshold_us, t.max_late_us
+    );
+    if t.late_bursts > 0 {
+        line.push_str(&format!(
+            "; a client that timed out on those was failed by the simulator, not by its own code: the machine kept \
+             the simulator's thread from running for up to {} µs ({})",
+            t.max_held_us,
+            if t.realtime {
+                "even a real-time thread waits where the kernel does not preempt itself (preempt=none or voluntary), \
+                 and for interrupts and a hypervisor"
+            } else {
+                "other threads' load: grant SCHED_FIFO, see the warning at start"
+            }
+        ));
+    }
+    if t.late_own_bursts > 0 {
+        line.push_str(&format!("; {} late beyond what held it up: a simulator bug", t.late_own_bursts));
+    }
+    line.push_str(
+        ". Not counted: the kernel's own pty delivery, which under CPU load can hold bytes in either direction for \
+         milliseconds",
+    );
+    line
 }
 
 /// Theoretical wire time of one control cycle: SYNC_WRITE goals (L=2), SYNC_READ request, n replies of `len` bytes,
@@ -727,7 +765,7 @@ pub fn cycle_wire_time(n: usize, len: usize, baud: u32, return_delay: Duration) 
     servo_ctl::wire_time(bytes, baud) + return_delay * n as u32
 }
 
-fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> Result<()> {
+fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, realtime: bool, json: bool) -> Result<()> {
     if servos == 0 || servos > 18 {
         bail!("--servos {servos}: the cycle's SYNC_WRITE fits 1..=18 servos");
     }
@@ -741,8 +779,23 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> R
     // Without pacing the simulator answers faster than any wire: don't take that for late replies.
     cfg.enforce_wire_time = pacing;
     let sim = hil_sim::shared_bus(&sim_config(c, servos, pacing), &ServoParams::default());
-    let server = PtyServer::spawn(sim).context("starting the simulated bus on a pty")?;
+    let options =
+        PtyOptions { realtime_priority: realtime.then_some(servo_ctl::rt::TWIN_PRIORITY), ..PtyOptions::default() };
+    let server = PtyServer::spawn_with(sim, options).context("starting the simulated bus on a pty")?;
     let path = server.path().to_string_lossy().into_owned();
+    // The bench measures the bus, not the scheduler: under CPU load a normal thread reads its replies late and the
+    // driver counts them as timeouts, so this thread asks for SCHED_FIFO like a control loop (after the twin's thread
+    // is started, which takes its own priority). Not for the vendor SDK, which busy-polls while it waits: real-time,
+    // it would keep a CPU from every normal thread, the kernel worker that moves the pty's bytes among them.
+    let client_realtime = realtime
+        && c.backend == Backend::Native
+        && match servo_ctl::rt::promote_current_thread(servo_ctl::rt::CONTROL_PRIORITY) {
+            Ok(()) => true,
+            Err(e) => {
+                tracing::warn!("bench: measuring under normal scheduling, so CPU load shows up as timeouts: {e}");
+                false
+            }
+        };
     let mut bus: Box<dyn ServoBus> = match c.backend {
         Backend::Native => Box::new(Bus::new(SerialTransport::open(&path, c.baud)?, cfg)),
         Backend::Vendor => open_vendor(&path, c.baud, &cfg)?,
@@ -781,7 +834,7 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> R
         }
     }
     drop(bus);
-    server.stop().context("simulated bus")?;
+    let twin = server.stop().context("simulated bus")?;
     times.sort_by(|a, b| a.total_cmp(b));
     let pct = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
     let median = pct(0.5);
@@ -803,6 +856,14 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> R
         "hz": 1e3 / median,
         "errors": errors,
         "error_kinds": error_kinds,
+        "client_realtime": client_realtime,
+        "twin_realtime": twin.realtime,
+        "twin_replies": twin.bursts,
+        "twin_late_replies": twin.late_bursts,
+        "twin_late_threshold_us": twin.threshold_us,
+        "twin_max_late_us": twin.max_late_us,
+        "twin_late_own_replies": twin.late_own_bursts,
+        "twin_max_held_us": twin.max_held_us,
     });
     if json {
         println!("{out}");
@@ -810,7 +871,7 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, json: bool) -> R
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     if errors > 0 {
-        bail!("{errors} servo read(s) failed during the bench");
+        bail!("{errors} servo read(s) failed during the bench; {}", describe_twin_timing(&twin));
     }
     Ok(())
 }
