@@ -336,18 +336,24 @@ impl PtyServer {
         self.timing.snapshot()
     }
 
-    /// The timeline so far, when [`PtyOptions::log`] is on (empty otherwise).
+    /// The timeline so far, when [`PtyOptions::log`] is on (empty otherwise); [`PtyServer::stop_with_log`] gives the
+    /// whole of it.
     pub fn log(&self) -> PtyLog {
         self.log.as_ref().map(|l| l.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default()
     }
 
     /// Stops serving; returns the final [`PtyTiming`], or the thread's I/O error if it had one.
-    pub fn stop(mut self) -> io::Result<PtyTiming> {
+    pub fn stop(self) -> io::Result<PtyTiming> {
+        self.stop_with_log().map(|(timing, _)| timing)
+    }
+
+    /// [`PtyServer::stop`], and the whole timeline (the thread may still send a late burst until it stops).
+    pub fn stop_with_log(mut self) -> io::Result<(PtyTiming, PtyLog)> {
         self.stop.store(true, Ordering::SeqCst);
         match self.thread.take().map(|t| t.join()) {
-            Some(Ok(r)) => r.map(|()| self.timing()),
+            Some(Ok(r)) => r.map(|()| (self.timing(), self.log())),
             Some(Err(_)) => Err(io::Error::other("pty thread panicked")),
-            None => Ok(self.timing()),
+            None => Ok((self.timing(), self.log())),
         }
     }
 

@@ -515,8 +515,7 @@ fn cycles_under_load(cycles: u32, twin: PtyOptions) -> LoadedRun {
     for h in hogs {
         h.join().unwrap();
     }
-    let log = server.log();
-    let twin = server.stop().expect("twin");
+    let (twin, log) = server.stop_with_log().expect("twin");
     let timed_out = timed_out_transactions(&rec, &log, &cfg);
     let summary = format!(
         "{cycles} cycles under {} busy threads: {} failed, {} SYNC_READs timed out ({} with the request reaching the \
