@@ -592,6 +592,12 @@ impl RobotModel {
         self.t_head_camera
     }
 
+    /// Replaces the camera bracket with a calibrated one (the robot's calibration file, an online update): every
+    /// head-chain transform after this uses it.
+    pub fn set_t_head_camera(&mut self, t_head_camera: Isometry3<f64>) {
+        self.t_head_camera = t_head_camera;
+    }
+
     /// `T_base_head(q_pan, q_tilt)`.
     #[inline]
     pub fn t_base_head(&self, q_pan: f64, q_tilt: f64) -> Isometry3<f64> {
