@@ -189,6 +189,20 @@ pub struct OnlineConfig {
     pub gate_px: f64,
     /// Minimum time between re-estimations, seconds.
     pub cooldown_s: f64,
+    /// A triggered re-estimation waits until the frames since its cause span this long (and are at least
+    /// `trigger_frames`): more frames, more matches, a better-constrained update than the first few give.
+    pub update_s: f64,
+    /// After a trigger the residual must come back within this ratio of its level before the change; until it does,
+    /// it triggers again (a partial update is followed by another) ...
+    pub converged_ratio: f64,
+    /// ... at most this many times: then the bracket from before the change is restored and the change reported
+    /// as not corrected (never a confident wrong answer).
+    pub max_updates: usize,
+    /// An estimate whose own rotation uncertainty is above this is not applied (the frames cannot decide) [deg].
+    pub max_sigma_deg: f64,
+    /// A re-estimation starts from the best of a grid of bracket rotations within this of the current one [deg]
+    /// (0: no search).
+    pub search_deg: f64,
     /// Whether an update estimates the translation too (at the fine gates). A knock bends the bracket — degrees
     /// of rotation, millimetres of shift — and over a short window the shift trades against the rotation (scene
     /// depths alike), so by default only the rotation is re-estimated and the translation kept from the offline
@@ -204,7 +218,7 @@ impl Default for OnlineConfig {
             window_s: 1.0,
             eta0: 1.0,
             damping: 1e-3,
-            max_iterations: 40,
+            max_iterations: 120,
             tolerance: 1e-7,
             sigma_ref_deg: 0.2,
             impact_accel: 30.0,
@@ -212,6 +226,11 @@ impl Default for OnlineConfig {
             trigger_frames: 3,
             gate_px: 6.0,
             cooldown_s: 0.5,
+            update_s: 0.6,
+            converged_ratio: 1.2,
+            max_updates: 4,
+            max_sigma_deg: 0.08,
+            search_deg: 1.5,
             translation: false,
             translation_prior_m: 0.003,
         }
@@ -497,6 +516,37 @@ impl CalibConfig {
                 ));
             }
         }
+        let o = &self.online;
+        pos("online.window_s", o.window_s)?;
+        pos("online.eta0", o.eta0)?;
+        pos("online.sigma_ref_deg", o.sigma_ref_deg)?;
+        pos("online.impact_accel", o.impact_accel)?;
+        pos("online.gate_px", o.gate_px)?;
+        pos("online.max_sigma_deg", o.max_sigma_deg)?;
+        nonneg("online.search_deg", o.search_deg)?;
+        nonneg("online.cooldown_s", o.cooldown_s)?;
+        nonneg("online.update_s", o.update_s)?;
+        if o.update_s >= o.window_s {
+            return Err(err("online.update_s", format!("{} must be < online.window_s ({})", o.update_s, o.window_s)));
+        }
+        if !(o.residual_ratio.is_finite() && o.residual_ratio > 1.0) {
+            return Err(err("online.residual_ratio", format!("{} must be > 1", o.residual_ratio)));
+        }
+        if !(o.converged_ratio.is_finite() && o.converged_ratio > 1.0 && o.converged_ratio <= o.residual_ratio) {
+            return Err(err(
+                "online.converged_ratio",
+                format!("{} must be in (1, residual_ratio = {}]", o.converged_ratio, o.residual_ratio),
+            ));
+        }
+        for (key, v) in [
+            ("online.trigger_frames", o.trigger_frames),
+            ("online.max_iterations", o.max_iterations),
+            ("online.max_updates", o.max_updates),
+        ] {
+            if v == 0 {
+                return Err(err(key, "0 must be >= 1".to_string()));
+            }
+        }
         let m = &self.image;
         pos("image.sigma_px", m.sigma_px)?;
         if !(m.canny_low > 0.0 && m.canny_low <= m.canny_high) {
@@ -522,15 +572,7 @@ impl CalibConfig {
         }
         pos("solver.occlusion_cell_px", s.occlusion_cell_px)?;
         let o = &self.online;
-        pos("online.window_s", o.window_s)?;
-        pos("online.eta0", o.eta0)?;
-        pos("online.sigma_ref_deg", o.sigma_ref_deg)?;
-        pos("online.impact_accel", o.impact_accel)?;
-        pos("online.gate_px", o.gate_px)?;
         pos("online.translation_prior_m", o.translation_prior_m)?;
-        if o.residual_ratio.is_nan() || o.residual_ratio <= 1.0 {
-            return Err(err("online.residual_ratio", format!("{} must be > 1", o.residual_ratio)));
-        }
         if o.damping.is_nan() || o.damping < 0.0 {
             return Err(err("online.damping", format!("{} must be >= 0", o.damping)));
         }

@@ -37,13 +37,16 @@ use crate::config::{CalibConfig, ImageConfig, OnlineConfig, SolverConfig};
 use crate::edges2d::{ImageEdges, detect_image_edges};
 use crate::features::{EdgePoint, LidarFeatures};
 use crate::io::Gray;
-use crate::solve::{EdgeIndex, Match, Projector, find_matches};
+use crate::solve::{EdgeIndex, Match, Projector, alignment_score, find_matches, score_map};
 
 /// What started a re-estimation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Trigger {
     Impact,
     Residual,
+    /// A refinement asked for by the caller (e.g. once a walking robot stands still after an update: the poses
+    /// of a still robot do not drift between the LiDAR edges and the images).
+    Refine,
 }
 
 /// One applied update.
@@ -58,7 +61,11 @@ pub struct RecalibEvent {
     pub sigma_rot_deg: f64,
     pub rotation_change_deg: f64,
     pub translation_change_m: f64,
+    /// The estimate (applied unless `rejected`).
     pub t_head_camera: Isometry3<f64>,
+    /// Why the estimate was not applied (the bracket is unchanged): its own uncertainty is beyond
+    /// `max_sigma_deg` — the data of these frames cannot decide.
+    pub rejected: Option<String>,
 }
 
 /// The monitor's view of one camera frame.
@@ -70,7 +77,33 @@ pub struct FrameReport {
     pub matches: usize,
     pub baseline_px: f64,
     pub update: Option<RecalibEvent>,
+    /// The updates since a change did not bring the residual back to its level before it: the bracket before them
+    /// is restored (this one) and the change reported as not corrected.
+    pub reverted: Option<Isometry3<f64>>,
 }
+
+/// A new LiDAR edge set on probation: its residuals on the frames it has seen beside the current set, and the
+/// current set's residuals on the same frames over its baseline then.
+struct NextEdges {
+    edges: Vec<EdgePoint>,
+    occluders: Vec<Point3<f32>>,
+    residuals: Vec<f64>,
+    ratios: Vec<f64>,
+}
+
+/// From a trigger until the residual is back where it was before the change.
+struct Recovery {
+    /// The baseline before the change: the level the updates must bring the residual back to.
+    reference: f64,
+    /// The bracket before the first update (restored if the updates do not converge).
+    t_camera_head_before: Isometry3<f64>,
+    updates: usize,
+    /// Frames in a row at the reference level since the last update.
+    good: usize,
+}
+
+/// Frames a new edge set is measured on before it replaces the current one.
+const HANDOVER_FRAMES: usize = 3;
 
 struct Frame {
     stamp: Stamp,
@@ -91,6 +124,14 @@ pub struct OnlineCalibrator {
     lidar_edges: Vec<EdgePoint>,
     /// The thinned cloud for the camera-side visibility test (edge-cloud frame).
     occluders: Vec<Point3<f32>>,
+    /// A new edge set being measured beside the current one before it replaces it (see `set_lidar_edges`).
+    next_edges: Option<NextEdges>,
+    /// After a trigger: until the residual is back at its level before the change (see `push_camera_frame`).
+    recovery: Option<Recovery>,
+    /// The updates after a change did not converge and were undone: no residual trigger until this time (an
+    /// impact or a [`Self::refine`] still can). The change stays unresolved until a refinement succeeds.
+    gave_up_until: Option<Stamp>,
+    unresolved: bool,
     window: VecDeque<Frame>,
     baseline: Option<f64>,
     warmup: Vec<f64>,
@@ -130,6 +171,10 @@ impl OnlineCalibrator {
             t_camera_head: t_head_camera.inverse(),
             lidar_edges: Vec::new(),
             occluders: Vec::new(),
+            next_edges: None,
+            recovery: None,
+            gave_up_until: None,
+            unresolved: false,
             window: VecDeque::new(),
             baseline: None,
             warmup: Vec::new(),
@@ -140,10 +185,24 @@ impl OnlineCalibrator {
         }
     }
 
-    /// Replaces the LiDAR edges (in the LiDAR frame) the camera frames are matched against.
+    /// New LiDAR edges (in the frame `t_edges_lidar` refers to) for the camera frames to be matched against.
+    ///
+    /// The first set is used at once. A later one (a walking robot's view moves on) is measured beside the current
+    /// set for a few frames and then replaces it, the residual baseline moving to its own level: the monitor never
+    /// compares one set's residuals with another's baseline (a better or worse set is not a bent bracket). A
+    /// re-estimation meanwhile cancels the hand-over: those frames may straddle the change.
     pub fn set_lidar_edges(&mut self, features: &LidarFeatures) {
-        self.lidar_edges = features.edges.clone();
-        self.occluders = features.occluders.clone();
+        if self.lidar_edges.is_empty() {
+            self.lidar_edges = features.edges.clone();
+            self.occluders = features.occluders.clone();
+        } else {
+            self.next_edges = Some(NextEdges {
+                edges: features.edges.clone(),
+                occluders: features.occluders.clone(),
+                residuals: Vec::new(),
+                ratios: Vec::new(),
+            });
+        }
     }
 
     /// The current estimate of the static bracket `T_head_camera`.
@@ -165,6 +224,17 @@ impl OnlineCalibrator {
         &self.log
     }
 
+    /// An impact has been seen (IMU spike or [`Self::note_impact`]) and no re-estimation has answered it yet.
+    pub fn impact_pending(&self) -> bool {
+        self.impact.is_some()
+    }
+
+    /// An impact seen elsewhere (the runtime's fall detection): re-estimate on the frames from `stamp` on.
+    pub fn note_impact(&mut self, stamp: Stamp) {
+        tracing::info!(stamp = stamp.0, "impact reported: recalibration on the next frames");
+        self.impact = Some(stamp);
+    }
+
     /// An IMU sample: a specific force this far from 1 g is an impact.
     pub fn push_imu(&mut self, s: &ImuSample) {
         let excess = (s.linear_acceleration.norm() - 9.80665).abs();
@@ -175,10 +245,19 @@ impl OnlineCalibrator {
     }
 
     fn frame_residual(&self, t_camera_lidar: &Isometry3<f64>, edges: &ImageEdges) -> (f64, usize) {
+        self.residual_against(&self.lidar_edges, &self.occluders, t_camera_lidar, edges)
+    }
+
+    fn residual_against(
+        &self,
+        lidar_edges: &[EdgePoint],
+        occluders: &[Point3<f32>],
+        t_camera_lidar: &Isometry3<f64>,
+        edges: &ImageEdges,
+    ) -> (f64, usize) {
         let index = EdgeIndex::new(edges);
-        let occl = (!self.occluders.is_empty()).then_some(self.occluders.as_slice());
-        let m =
-            find_matches(&self.lidar_edges, t_camera_lidar, &self.proj, &index, &self.solver, self.cfg.gate_px, occl);
+        let occl = (!occluders.is_empty()).then_some(occluders);
+        let m = find_matches(lidar_edges, t_camera_lidar, &self.proj, &index, &self.solver, self.cfg.gate_px, occl);
         let r2: f64 = m
             .iter()
             .map(|mm| {
@@ -204,7 +283,15 @@ impl OnlineCalibrator {
         }
         let edges = detect_image_edges(gray, &self.image)?;
         let t_head_edges = self.t_head_lidar(q_pan, q_tilt) * t_edges_lidar.inverse();
-        let (residual, matches) = self.frame_residual(&(self.t_camera_head * t_head_edges), &edges);
+        let t_camera_edges = self.t_camera_head * t_head_edges;
+        let (residual, matches) = self.frame_residual(&t_camera_edges, &edges);
+        if let Some(next) = &self.next_edges {
+            let (r, _) = self.residual_against(&next.edges, &next.occluders, &t_camera_edges, &edges);
+            let r = if r.is_finite() { r } else { self.cfg.gate_px };
+            if let Some(n) = self.next_edges.as_mut() {
+                n.residuals.push(r);
+            }
+        }
         self.window.push_back(Frame { stamp, t_head_edges, edges, residual });
         while self.window.front().is_some_and(|f| stamp.secs_since(f.stamp) > self.cfg.window_s) {
             self.window.pop_front();
@@ -223,15 +310,54 @@ impl OnlineCalibrator {
             }
             Some(b) => b,
         };
-        let high = self.baseline.is_some() && res > self.cfg.residual_ratio * baseline;
+        // In recovery the residual is held to its level before the change; otherwise to the running baseline.
+        let high = match &self.recovery {
+            Some(r) => res > self.cfg.converged_ratio * r.reference,
+            None => self.baseline.is_some() && res > self.cfg.residual_ratio * baseline,
+        };
         self.above = if high { self.above + 1 } else { 0 };
-        if !high && let Some(b) = self.baseline.as_mut() {
+        let mut reverted = None;
+        if let Some(r) = self.recovery.as_mut() {
+            r.good = if high { 0 } else { r.good + 1 };
+            if r.good >= 2 * self.cfg.trigger_frames.max(1) {
+                tracing::info!(stamp = stamp.0, updates = r.updates, "recalibration converged");
+                self.recovery = None;
+            }
+        }
+        if let (Some(n), Some(b)) = (self.next_edges.as_mut(), self.baseline) {
+            n.ratios.push(res / b);
+        }
+        // Hand over to a new edge set once it has been measured on a few frames that are not high (never in
+        // recovery). The new baseline keeps the state of alignment: the new set's level divided by how far above its
+        // baseline the current set was on the same frames.
+        if self.above == 0
+            && self.recovery.is_none()
+            && self.next_edges.as_ref().is_some_and(|n| n.residuals.len() >= HANDOVER_FRAMES)
+            && let Some(n) = self.next_edges.take()
+        {
+            let median = |v: &[f64]| {
+                let mut v = v.to_vec();
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            let ratio = median(&n.ratios).max(1.0);
+            let b = median(&n.residuals) / ratio;
+            self.lidar_edges = n.edges;
+            self.occluders = n.occluders;
+            self.baseline = Some(b);
+            return Ok(FrameReport { stamp, residual_px: residual, matches, baseline_px: b, update: None, reverted });
+        }
+        if !high
+            && self.recovery.is_none()
+            && let Some(b) = self.baseline.as_mut()
+        {
             *b = 0.95 * *b + 0.05 * res;
         }
         let cooled = self.last_update.is_none_or(|t| stamp.secs_since(t) >= self.cfg.cooldown_s);
+        let resting = self.gave_up_until.is_some_and(|t| stamp < t);
         let trigger = if self.impact.is_some() && cooled {
             Some(Trigger::Impact)
-        } else if self.above >= self.cfg.trigger_frames && cooled {
+        } else if self.above >= self.cfg.trigger_frames && cooled && !resting {
             Some(Trigger::Residual)
         } else {
             None
@@ -241,28 +367,60 @@ impl OnlineCalibrator {
             // Frames since the cause: the impact, or the run of high residuals.
             let since = match trig {
                 Trigger::Impact => self.impact.unwrap_or(stamp),
-                Trigger::Residual => {
+                Trigger::Residual | Trigger::Refine => {
                     let n = self.above.min(self.window.len());
                     self.window[self.window.len() - n].stamp
                 }
             };
             let frames: Vec<usize> = (0..self.window.len()).filter(|&i| self.window[i].stamp >= since).collect();
-            if frames.len() >= self.cfg.trigger_frames.max(1) {
-                let ev = self.reestimate(stamp, trig, &frames);
-                if let Some(ev) = ev {
-                    tracing::info!(
+            let span = frames.first().map_or(0.0, |&i| stamp.secs_since(self.window[i].stamp));
+            if frames.len() >= self.cfg.trigger_frames.max(1) && span >= self.cfg.update_s {
+                let recovering = self.recovery.get_or_insert(Recovery {
+                    reference: self.baseline.unwrap_or(baseline),
+                    t_camera_head_before: self.t_camera_head,
+                    updates: 0,
+                    good: 0,
+                });
+                if recovering.updates >= self.cfg.max_updates {
+                    // The updates did not bring it back: keep the bracket from before the change, say so.
+                    let before = recovering.t_camera_head_before;
+                    tracing::warn!(
                         stamp = stamp.0,
-                        trigger = ?ev.trigger,
-                        rotation_change_deg = ev.rotation_change_deg,
-                        translation_change_m = ev.translation_change_m,
-                        eta = ev.eta,
-                        "extrinsic updated"
+                        updates = recovering.updates,
+                        "recalibration did not converge: the bracket before the change is restored"
                     );
-                    self.log.push(ev.clone());
-                    self.last_update = Some(stamp);
+                    self.t_camera_head = before;
+                    self.recovery = None;
                     self.impact = None;
                     self.above = 0;
-                    update = Some(ev);
+                    self.last_update = Some(stamp);
+                    // Wait for better data (the robot standing still, an impact) before trying again.
+                    self.gave_up_until = Some(stamp.add_secs(10.0));
+                    self.unresolved = true;
+                    reverted = Some(before.inverse());
+                } else {
+                    let ev = self.reestimate(stamp, trig, &frames);
+                    // The frames a hand-over was measured on may straddle the change: start it again later.
+                    self.next_edges = None;
+                    if let Some(ev) = ev {
+                        tracing::info!(
+                            stamp = stamp.0,
+                            trigger = ?ev.trigger,
+                            rotation_change_deg = ev.rotation_change_deg,
+                            translation_change_m = ev.translation_change_m,
+                            eta = ev.eta,
+                            "extrinsic updated"
+                        );
+                        if let Some(r) = self.recovery.as_mut() {
+                            r.updates += 1;
+                            r.good = 0;
+                        }
+                        self.log.push(ev.clone());
+                        self.last_update = Some(stamp);
+                        self.impact = None;
+                        self.above = 0;
+                        update = Some(ev);
+                    }
                 }
             }
         }
@@ -270,15 +428,65 @@ impl OnlineCalibrator {
             stamp,
             residual_px: residual,
             matches,
-            baseline_px: self.baseline.unwrap_or(baseline),
+            baseline_px: self.recovery.as_ref().map_or(self.baseline.unwrap_or(baseline), |r| r.reference),
             update,
+            reverted,
         })
+    }
+
+    /// The coarse start of a re-estimation: a grid of bracket rotations around the current one (camera frame,
+    /// ±`search_deg`), scored on blurred edge-distance maps of a few of the frames (the offline solver's coarse
+    /// search, rotation only). A bend of a degree moves the edges ≈10 px, where the coarse gates' nearest matches
+    /// can be the wrong edges of a repetitive texture; the score counts every edge near its image edge at once.
+    fn rotation_search(&self, idx: &[usize]) -> Isometry3<f64> {
+        let half = self.cfg.search_deg.to_radians();
+        if half <= 0.0 || idx.is_empty() {
+            return self.t_camera_head;
+        }
+        let nr = 4i32;
+        let step = half / nr as f64;
+        let blur = (self.proj.c.fx * step).clamp(2.0, 12.0);
+        let stride = (self.lidar_edges.len() / 500).max(1);
+        let sample: Vec<EdgePoint> = self.lidar_edges.iter().step_by(stride).copied().collect();
+        let picks: Vec<usize> = {
+            let mut p = vec![idx[0], idx[idx.len() / 2], idx[idx.len() - 1]];
+            p.dedup();
+            p
+        };
+        let frames: Vec<(Isometry3<f64>, Vec<f32>, usize)> = picks
+            .iter()
+            .map(|&i| {
+                let f = &self.window[i];
+                (f.t_head_edges, score_map(&f.edges, blur), f.edges.map.width)
+            })
+            .collect();
+        let score = |t_ch: &Isometry3<f64>| -> f64 {
+            frames.iter().map(|(the, map, w)| alignment_score(&sample, &(t_ch * the), &self.proj, map, *w)).sum()
+        };
+        let t0 = self.t_camera_head;
+        let (mut best, mut best_score) = (t0, score(&t0));
+        let initial = best_score;
+        for a in -nr..=nr {
+            for b in -nr..=nr {
+                for c in -nr..=nr {
+                    let w = Vector3::new(a as f64, b as f64, c as f64) * step;
+                    let t = Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_scaled_axis(w)) * t0;
+                    let sc = score(&t);
+                    if sc > best_score {
+                        (best, best_score) = (t, sc);
+                    }
+                }
+            }
+        }
+        // Only a clearly better cell moves the start (noise in a flat score must not).
+        if best_score > 1.05 * initial { best } else { t0 }
     }
 
     /// Alg. S3 on the frames `idx` of the window, coarse-to-fine gates; `None` when the data cannot support it.
     fn reestimate(&mut self, stamp: Stamp, trigger: Trigger, idx: &[usize]) -> Option<RecalibEvent> {
         let before = self.t_camera_head;
-        let mut w = cayley_inv(before.rotation.to_rotation_matrix().matrix());
+        let start = self.rotation_search(idx);
+        let mut w = cayley_inv(start.rotation.to_rotation_matrix().matrix());
         let mut p = before.translation.vector;
         let gates = [self.cfg.gate_px * 3.0, self.cfg.gate_px * 1.5, self.cfg.gate_px * 0.6, self.cfg.gate_px * 0.35];
         let mut iterations = 0;
@@ -392,7 +600,12 @@ impl OnlineCalibrator {
             Translation3::from(p),
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(cayley(&w))),
         );
-        self.t_camera_head = after;
+        let rejected = (sigma_rot_deg.is_nan() || sigma_rot_deg > self.cfg.max_sigma_deg).then(|| {
+            format!("its own uncertainty σ {sigma_rot_deg:.3}° is over max_sigma_deg = {}°", self.cfg.max_sigma_deg)
+        });
+        if rejected.is_none() {
+            self.t_camera_head = after;
+        }
         Some(RecalibEvent {
             stamp,
             trigger,
@@ -404,7 +617,40 @@ impl OnlineCalibrator {
             rotation_change_deg: after.rotation.angle_to(&before.rotation).to_degrees(),
             translation_change_m: (after.translation.vector - before.translation.vector).norm(),
             t_head_camera: after.inverse(),
+            rejected,
         })
+    }
+
+    /// Re-estimates on every frame in the window now (see [`Trigger::Refine`]); `None` when there are too few frames or
+    /// the data cannot support it. Like any update it is logged, and applied unless rejected.
+    pub fn refine(&mut self, stamp: Stamp) -> Option<RecalibEvent> {
+        if self.lidar_edges.is_empty() || self.window.len() < self.cfg.trigger_frames.max(1) {
+            return None;
+        }
+        let frames: Vec<usize> = (0..self.window.len()).collect();
+        let ev = self.reestimate(stamp, Trigger::Refine, &frames)?;
+        tracing::info!(stamp = stamp.0, rotation_change_deg = ev.rotation_change_deg, "extrinsic refined");
+        self.next_edges = None;
+        self.log.push(ev.clone());
+        self.last_update = Some(stamp);
+        if ev.rejected.is_none() {
+            self.unresolved = false;
+            self.gave_up_until = None;
+            self.recovery = None;
+            self.above = 0;
+        }
+        Some(ev)
+    }
+
+    /// A change the updates could not correct is waiting (see [`FrameReport::reverted`]): a refinement on better
+    /// data (a robot standing still) is due.
+    pub fn is_unresolved(&self) -> bool {
+        self.unresolved
+    }
+
+    /// Re-estimations since a change have not yet brought the residual back to its level before it.
+    pub fn is_recovering(&self) -> bool {
+        self.recovery.is_some()
     }
 
     /// Residuals of the frames still in the window (for logs and tests).

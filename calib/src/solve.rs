@@ -380,13 +380,19 @@ pub fn levenberg_marquardt(
 
 /// The distance-transform score map of the image edges: `exp(−d²/2s²)` per pixel, `d` the distance to the nearest
 /// edge pixel (a blurred edge image; the blur `s` sets how far the score reaches).
-fn score_map(edges: &ImageEdges, s: f64) -> Vec<f32> {
+pub(crate) fn score_map(edges: &ImageEdges, s: f64) -> Vec<f32> {
     let k = -1.0 / (2.0 * s * s) as f32;
     edges.distance.iter().map(|d| (d * d * k).exp()).collect()
 }
 
 /// Alignment of an estimate: the sum of the score map under the projected points.
-fn alignment_score(points: &[EdgePoint], t: &Isometry3<f64>, proj: &Projector, map: &[f32], w: usize) -> f64 {
+pub(crate) fn alignment_score(
+    points: &[EdgePoint],
+    t: &Isometry3<f64>,
+    proj: &Projector,
+    map: &[f32],
+    w: usize,
+) -> f64 {
     points
         .iter()
         .map(|e| {
