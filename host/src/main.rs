@@ -1,10 +1,7 @@
 //! `humanoid`: the one binary on the robot and on a laptop — servo tools, the simulated twin, the robot model.
 
 use clap::{Parser, Subcommand};
-
-mod cmd;
-mod ros;
-mod runtime;
+use host::{cmd, configs};
 
 #[derive(Debug, Parser)]
 #[command(name = "humanoid", version, about = "18-DOF STS3215 humanoid: servos, model, simulator", long_about = None)]
@@ -36,6 +33,8 @@ enum Command {
     Replay(cmd::replay::ReplayArgs),
     /// Recordings as files: what one holds, and a cut one (a killed run's .part) rewritten as complete.
     Log(cmd::log::LogArgs),
+    /// The shipped configs: where each is read from, print one, export them to edit.
+    Config(configs::ConfigArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -61,6 +60,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(a) => cmd::run::run(a),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Log(a) => cmd::log::run(a),
+        Command::Config(a) => configs::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

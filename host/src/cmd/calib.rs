@@ -1,6 +1,6 @@
 //! `humanoid calib lidar-camera`: targetless LiDAR–camera extrinsic calibration from one dense cloud and one image
 //! (or the first seconds of a recording). The output file is written only on success, atomically.
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use calib::io::{self, Gray};
@@ -44,9 +44,9 @@ pub struct LidarCameraArgs {
     /// Where the calibrated extrinsic goes (same layout as --init); untouched on any error.
     #[arg(long)]
     out: PathBuf,
-    /// Calibration settings.
-    #[arg(long, default_value = "config/calib.toml")]
-    config: PathBuf,
+    /// Calibration settings (default: the shipped calib.toml; see `humanoid config list`).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Outdoor scene: 1 m voxels instead of 0.5 m.
     #[arg(long)]
     outdoor: bool,
@@ -74,20 +74,14 @@ pub fn run(args: &CalibArgs) -> Result<()> {
 }
 
 fn load_config(a: &LidarCameraArgs) -> Result<CalibConfig> {
-    let mut cfg = if a.config.exists() {
-        CalibConfig::load(&a.config)?
-    } else if a.config == Path::new("config/calib.toml") {
-        CalibConfig::default()
-    } else {
-        bail!("--config {}: no such file", a.config.display());
-    };
+    let (mut cfg, source) = crate::configs::calib(a.config.as_deref())?;
     if a.outdoor {
         cfg.geometric.voxel_m = 1.0;
     }
     if let Some(f) = a.lidar_fov {
         cfg.intensity.lidar_fov_deg = f;
     }
-    cfg.validate(&a.config)?;
+    cfg.validate(&source)?;
     Ok(cfg)
 }
 

@@ -1,6 +1,6 @@
 //! `humanoid model ...`: the robot model from robot.toml — URDF/MJCF export, forward and inverse kinematics.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use kinematics::{Joint, JointVector, KinematicsError, RobotModel, Side};
@@ -45,21 +45,8 @@ pub enum ModelCommand {
     },
 }
 
-/// `--config` if given; else `config/robot.toml` here, else the workspace's.
-fn model_path(arg: &Option<PathBuf>) -> PathBuf {
-    if let Some(p) = arg {
-        return p.clone();
-    }
-    let here = Path::new("config/robot.toml");
-    if here.exists() {
-        return here.to_path_buf();
-    }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/robot.toml")
-}
-
 pub fn run(args: &ModelArgs) -> anyhow::Result<()> {
-    let path = model_path(&args.config);
-    let model = RobotModel::load(&path).with_context(|| format!("loading the robot model {}", path.display()))?;
+    let model = crate::configs::robot(args.config.as_deref())?;
     match &args.command {
         ModelCommand::Urdf => print!("{}", model.to_urdf()),
         ModelCommand::Mjcf => print!("{}", model.to_mjcf()),
@@ -177,6 +164,7 @@ fn ik(model: &RobotModel, leg: &str, foot: &str, as_json: bool) -> anyhow::Resul
 mod tests {
     use super::*;
     use clap::Parser;
+    use std::path::Path;
 
     #[derive(Debug, Parser)]
     struct Cli {
@@ -230,7 +218,6 @@ mod tests {
 
     #[test]
     fn the_default_model_is_found_and_commands_run() {
-        assert!(model_path(&None).exists(), "config/robot.toml found from here or the workspace");
         let run_ok = |args: &[&str]| run(&parse(args)).unwrap_or_else(|e| panic!("{args:?}: {e:#}"));
         run_ok(&["model", "fk", "--q", "{\"l_knee_pitch\": 0.5}", "--json"]);
         run_ok(&["model", "ik", "--leg", "left", "--foot", "0.01,0.045,-0.22", "--json"]);

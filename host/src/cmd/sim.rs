@@ -3,9 +3,10 @@
 //! second without writing a file; `worlds` lists the shipped worlds.
 
 use std::io::{BufWriter, Seek, SeekFrom, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::configs;
 use anyhow::{Context, bail};
 use hil_sim::sensors::{self, RecordOptions, RecordStats, ScriptedMotion, SensorsConfig, World};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -72,45 +73,8 @@ pub enum SimCommand {
     },
 }
 
-/// `config/<rel>` here if it exists, else the workspace's.
-fn config_path(rel: &str) -> PathBuf {
-    let here = Path::new("config").join(rel);
-    if here.exists() {
-        return here;
-    }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../config").join(rel)
-}
-
-fn shipped_worlds() -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(config_path("worlds"))
-        .map(|rd| {
-            rd.filter_map(|e| e.ok())
-                .map(|e| e.path())
-                .filter(|p| p.extension().is_some_and(|x| x == "toml"))
-                .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
-                .collect()
-        })
-        .unwrap_or_default();
-    names.sort();
-    names
-}
-
 fn threads() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
-}
-
-/// `--world`: a path to a file, or a name in config/worlds.
-fn world_path(arg: &str) -> anyhow::Result<PathBuf> {
-    let as_path = Path::new(arg);
-    if as_path.is_file() {
-        return Ok(as_path.to_path_buf());
-    }
-    let looks_like_path = arg.contains('/') || arg.ends_with(".toml");
-    let named = config_path("worlds").join(format!("{arg}.toml"));
-    if !looks_like_path && named.is_file() {
-        return Ok(named);
-    }
-    bail!("--world {arg:?}: no such file, and not a shipped world (shipped: {})", shipped_worlds().join(", "))
 }
 
 struct Loaded {
@@ -124,14 +88,13 @@ fn load(inputs: &RunInputs) -> anyhow::Result<Loaded> {
     if !(inputs.duration.is_finite() && inputs.duration >= 0.1 && inputs.duration <= 3600.0) {
         bail!("--duration {}: must lie between 0.1 and 3600 simulated seconds", inputs.duration);
     }
-    let wp = world_path(&inputs.world)?;
-    let world = World::load(&wp).with_context(|| format!("--world {}", inputs.world))?;
-    let sp = inputs.sensors.clone().unwrap_or_else(|| config_path("sensors.toml"));
-    let cfg = SensorsConfig::load(&sp).with_context(|| format!("--sensors {}", sp.display()))?;
-    let rp = inputs.robot.clone().unwrap_or_else(|| config_path("robot.toml"));
-    let model = RobotModel::load(&rp).with_context(|| format!("--robot {}", rp.display()))?;
+    let wc = configs::world(&inputs.world).with_context(|| format!("--world {}", inputs.world))?;
+    let world = World::from_toml_str(&wc.text, &wc.path()).with_context(|| format!("--world {}", inputs.world))?;
+    let sc = configs::flag_or_shipped(inputs.sensors.as_deref(), "sensors.toml")?;
+    let cfg = SensorsConfig::from_toml_str(&sc.text, &sc.path()).context("--sensors")?;
+    let model = configs::robot(inputs.robot.as_deref()).context("--robot")?;
     // The file name, not the path: the recording must not depend on where the checkout lives.
-    let world_label = wp.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let world_label = wc.path().file_name().map(|n| n.to_string_lossy().replace(" (built in)", "")).unwrap_or_default();
     Ok(Loaded { world, world_label, cfg, model })
 }
 
@@ -309,9 +272,9 @@ pub fn run(args: &SimArgs) -> anyhow::Result<()> {
         }
         SimCommand::Worlds { json } => {
             let mut rows = Vec::new();
-            for name in shipped_worlds() {
-                let p = config_path("worlds").join(format!("{name}.toml"));
-                let w = World::load(&p).with_context(|| format!("{}", p.display()))?;
+            for name in configs::world_names() {
+                let c = configs::world(name)?;
+                let w = World::from_toml_str(&c.text, &c.path()).with_context(|| c.name())?;
                 rows.push(json!({
                     "name": name,
                     "description": w.description,

@@ -23,7 +23,7 @@ use msgs::{
 };
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
 use serde_json::{Value, json};
-use slam::gs::{Frame, GsConfig, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
+use slam::gs::{Frame, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
 
 #[derive(Debug, clap::Args)]
 pub struct MapArgs {
@@ -41,13 +41,13 @@ pub struct MapArgs {
     /// Image scale (0.5 = half resolution).
     #[arg(long, default_value_t = 1.0)]
     scale: f64,
-    /// Map parameters (default: config/gs.toml if present, else built-in defaults).
+    /// Map parameters (default: the shipped gs.toml; see `humanoid config list`).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Robot model (head chain).
-    #[arg(long, default_value = "config/robot.toml")]
-    robot: PathBuf,
-    /// Odometry parameters (default: config/lio.toml if present).
+    /// Robot model (head chain; default: the shipped robot.toml).
+    #[arg(long)]
+    robot: Option<PathBuf>,
+    /// Odometry parameters (default: the shipped lio.toml).
     #[arg(long)]
     lio_config: Option<PathBuf>,
     /// Use this TUM trajectory of T_world_base (e.g. from `humanoid slam odom`) as the prior instead of running
@@ -245,11 +245,7 @@ struct Bag<'a> {
 
 fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar, bag: &Bag) -> Result<Value> {
     let (model, info) = (bag.model, bag.info);
-    let mut cfg = match &a.config {
-        Some(p) => GsConfig::load(p)?,
-        None if Path::new("config/gs.toml").exists() => GsConfig::load(Path::new("config/gs.toml"))?,
-        None => GsConfig::default(),
-    };
+    let mut cfg = crate::configs::gs(a.config.as_deref())?;
     if variant == Variant::NoAdaptiveWeight {
         cfg.adaptive_weight = false;
     }
@@ -269,13 +265,7 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar,
     let mut prior = match &a.poses {
         Some(p) => Prior::Poses { traj: read_tum(p)?, window: VecDeque::new() },
         None => {
-            let lio_cfg = match &a.lio_config {
-                Some(p) => slam::lio::LioConfig::load(p)?,
-                None if Path::new("config/lio.toml").exists() => {
-                    slam::lio::LioConfig::load(Path::new("config/lio.toml"))?
-                }
-                None => slam::lio::LioConfig::default(),
-            };
+            let lio_cfg = crate::configs::lio(a.lio_config.as_deref())?;
             let ext = slam::lio::Extrinsics { t_base_imu: info.t_base_imu, t_base_lidar: info.t_base_lidar };
             Prior::Odometry(Box::new(slam::lio::Lio::new(lio_cfg, ext)?))
         }
@@ -489,7 +479,7 @@ pub fn run(a: &MapArgs) -> Result<()> {
     } else {
         vec![Variant::Full]
     };
-    let model = RobotModel::load(&a.robot).with_context(|| format!("loading {}", a.robot.display()))?;
+    let model = crate::configs::robot(a.robot.as_deref())?;
     let rec = Recording::open(&a.bag).with_context(|| format!("--bag {}", a.bag.display()))?;
     let info = scan_bag(&rec, &model)?;
     let bag = Bag { rec: &rec, info: &info, model: &model };

@@ -27,12 +27,12 @@ pub struct OdomArgs {
     /// Output trajectory, TUM format (`t x y z qx qy qz qw`).
     #[arg(long)]
     out: PathBuf,
-    /// Odometry parameters (default: config/lio.toml when it exists, else the built-in defaults).
+    /// Odometry parameters (default: the shipped lio.toml; see `humanoid config list`).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Robot model for the sensor mounts when the bag has no /tf_static.
-    #[arg(long, default_value = "config/robot.toml")]
-    robot: PathBuf,
+    /// Robot model for the sensor mounts when the bag has no /tf_static (default: the shipped robot.toml).
+    #[arg(long)]
+    robot: Option<PathBuf>,
     /// Override `time_offset_s` of the config (IMU stamp − LiDAR stamp, seconds).
     #[arg(long, allow_hyphen_values = true)]
     time_offset: Option<f64>,
@@ -65,8 +65,7 @@ struct Log {
 fn load_config(args: &OdomArgs) -> Result<LioConfig> {
     let mut cfg = match &args.config {
         Some(p) => LioConfig::load(p).with_context(|| format!("--config {}", p.display()))?,
-        None if Path::new("config/lio.toml").exists() => LioConfig::load(Path::new("config/lio.toml"))?,
-        None => LioConfig::default(),
+        None => crate::configs::lio(None)?,
     };
     if let Some(off) = args.time_offset {
         cfg.time_offset_s = off;
@@ -140,9 +139,8 @@ pub fn run(args: &OdomArgs) -> Result<()> {
                         (Some(i), Some(l)) => Extrinsics { t_base_imu: i, t_base_lidar: l },
                         _ => {
                             extrinsics_source = "robot model";
-                            let model = kinematics::RobotModel::load(&args.robot).with_context(|| {
-                                format!("no base→lidar/imu in /tf_static, and --robot {}", args.robot.display())
-                            })?;
+                            let model = crate::configs::robot(args.robot.as_deref())
+                                .context("no base→lidar/imu in /tf_static, so the robot model's")?;
                             Extrinsics { t_base_imu: model.t_base_imu(), t_base_lidar: model.t_base_lidar() }
                         }
                     };

@@ -1,0 +1,299 @@
+//! Where every command finds its configs, one way for all of them:
+//!
+//! 1. a file the user names (`--config`, `--robot`, a path in their own host.toml) — relative paths inside a
+//!    host.toml are relative to that file's folder;
+//! 2. otherwise the shipped file of that name, taken from the folder `HUMANOID_CONFIG_DIR` when it is set and holds
+//!    one (a lab's own robot.toml, say), else from the copy compiled into the binary.
+//!
+//! The shipped files are compiled in (not looked up beside the build tree or in the current directory), so an
+//! installed binary runs from anywhere; `humanoid config export DIR` writes them out to edit, and `humanoid config
+//! list` shows where each would be read from. The robot's own calibration (written by online recalibration) lives
+//! in [`user_dir`].
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+
+/// Every shipped config, by its name under `config/`.
+pub const SHIPPED: &[(&str, &str)] = &[
+    ("host.toml", include_str!("../../config/host.toml")),
+    ("robot.toml", include_str!("../../config/robot.toml")),
+    ("gait.toml", include_str!("../../config/gait.toml")),
+    ("gait_bad.toml", include_str!("../../config/gait_bad.toml")),
+    ("gait_baseline.toml", include_str!("../../config/gait_baseline.toml")),
+    ("physics.toml", include_str!("../../config/physics.toml")),
+    ("sensors.toml", include_str!("../../config/sensors.toml")),
+    ("lio.toml", include_str!("../../config/lio.toml")),
+    ("gs.toml", include_str!("../../config/gs.toml")),
+    ("calib.toml", include_str!("../../config/calib.toml")),
+    ("worlds/room.toml", include_str!("../../config/worlds/room.toml")),
+    ("worlds/corridor.toml", include_str!("../../config/worlds/corridor.toml")),
+    ("worlds/lab.toml", include_str!("../../config/worlds/lab.toml")),
+    ("worlds/courtyard.toml", include_str!("../../config/worlds/courtyard.toml")),
+    ("worlds/calib_corner.toml", include_str!("../../config/worlds/calib_corner.toml")),
+    ("worlds/calib_murals.toml", include_str!("../../config/worlds/calib_murals.toml")),
+];
+
+/// The environment variable naming a folder whose files override the shipped ones by name.
+pub const DIR_ENV: &str = "HUMANOID_CONFIG_DIR";
+
+/// Where a config's text came from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// A file on disk.
+    File(PathBuf),
+    /// The copy compiled into the binary, by its shipped name.
+    BuiltIn(&'static str),
+}
+
+/// A config's text and its origin (what errors and the log name).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigText {
+    pub source: Source,
+    pub text: String,
+}
+
+impl ConfigText {
+    /// The name errors use: the path, or `config/NAME (built in)`.
+    pub fn name(&self) -> String {
+        match &self.source {
+            Source::File(p) => p.display().to_string(),
+            Source::BuiltIn(n) => format!("config/{n} (built in)"),
+        }
+    }
+
+    /// A path for loaders that want one in their messages.
+    pub fn path(&self) -> PathBuf {
+        PathBuf::from(self.name())
+    }
+
+    /// The folder relative paths inside this file are resolved against (`None` for a built-in file: its relative
+    /// paths name other shipped files).
+    pub fn dir(&self) -> Option<PathBuf> {
+        match &self.source {
+            Source::File(p) => Some(p.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf)),
+            Source::BuiltIn(_) => None,
+        }
+    }
+}
+
+fn builtin(name: &str) -> Option<(&'static str, &'static str)> {
+    SHIPPED.iter().copied().find(|(n, _)| *n == name)
+}
+
+/// Reads a file the user named.
+pub fn file(path: &Path) -> Result<ConfigText> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(ConfigText { source: Source::File(path.to_path_buf()), text })
+}
+
+/// The shipped config `name` (e.g. `robot.toml`, `worlds/lab.toml`): from `HUMANOID_CONFIG_DIR` when it holds it,
+/// else the built-in copy.
+pub fn shipped(name: &str) -> Result<ConfigText> {
+    if let Some(dir) = std::env::var_os(DIR_ENV).filter(|d| !d.is_empty()) {
+        let p = PathBuf::from(dir).join(name);
+        if p.is_file() {
+            return file(&p);
+        }
+    }
+    match builtin(name) {
+        Some((n, text)) => Ok(ConfigText { source: Source::BuiltIn(n), text: text.to_string() }),
+        None => {
+            let names: Vec<&str> = SHIPPED.iter().map(|(n, _)| *n).collect();
+            bail!("no shipped config named {name:?} (shipped: {})", names.join(", "))
+        }
+    }
+}
+
+/// The user's file when a flag names one, else the shipped `name`.
+pub fn flag_or_shipped(flag: Option<&Path>, name: &str) -> Result<ConfigText> {
+    match flag {
+        Some(p) => file(p),
+        None => shipped(name),
+    }
+}
+
+/// A path written inside a config file `base` (host.toml's `[files]`, `[sim]`): absolute as it is; relative to the
+/// file's folder; inside a built-in file, the shipped file of that name.
+pub fn resolve(base: Option<&Path>, rel: &Path) -> Result<ConfigText> {
+    if rel.is_absolute() {
+        return file(rel);
+    }
+    match base {
+        Some(dir) => file(&dir.join(rel)),
+        None => shipped(&rel.to_string_lossy()),
+    }
+}
+
+/// The shipped world `name` (`lab`), or a world file the user names (`./my_world.toml`).
+pub fn world(name_or_path: &str) -> Result<ConfigText> {
+    let p = Path::new(name_or_path);
+    if p.extension().is_some_and(|e| e == "toml") || name_or_path.contains('/') {
+        return file(p);
+    }
+    shipped(&format!("worlds/{name_or_path}.toml"))
+        .with_context(|| format!("world {name_or_path:?}: {}", world_names().join(", ")))
+}
+
+/// The shipped worlds' names.
+pub fn world_names() -> Vec<&'static str> {
+    SHIPPED.iter().filter_map(|(n, _)| n.strip_prefix("worlds/").and_then(|w| w.strip_suffix(".toml"))).collect()
+}
+
+/// The robot's own data (its calibration): `HUMANOID_CONFIG_DIR` when set, else `$XDG_CONFIG_HOME/humanoid`, else
+/// `~/.config/humanoid`.
+pub fn user_dir() -> Option<PathBuf> {
+    if let Some(d) = std::env::var_os(DIR_ENV).filter(|d| !d.is_empty()) {
+        return Some(PathBuf::from(d));
+    }
+    if let Some(x) = std::env::var_os("XDG_CONFIG_HOME").filter(|d| !d.is_empty()) {
+        return Some(PathBuf::from(x).join("humanoid"));
+    }
+    std::env::var_os("HOME").filter(|d| !d.is_empty()).map(|h| PathBuf::from(h).join(".config/humanoid"))
+}
+
+/// The robot model: `--robot`/`--config` when given, else the shipped `robot.toml`.
+pub fn robot(flag: Option<&Path>) -> Result<kinematics::RobotModel> {
+    let c = flag_or_shipped(flag, "robot.toml")?;
+    kinematics::RobotModel::from_toml_str(&c.text).with_context(|| format!("loading the robot model {}", c.name()))
+}
+
+/// Odometry parameters: the flag's file, else the shipped `lio.toml`.
+pub fn lio(flag: Option<&Path>) -> Result<slam::lio::LioConfig> {
+    let c = flag_or_shipped(flag, "lio.toml")?;
+    slam::lio::LioConfig::from_toml_str(&c.text).with_context(|| format!("loading {}", c.name()))
+}
+
+/// Gaussian-map parameters: the flag's file, else the shipped `gs.toml`.
+pub fn gs(flag: Option<&Path>) -> Result<slam::gs::GsConfig> {
+    let c = flag_or_shipped(flag, "gs.toml")?;
+    Ok(slam::gs::GsConfig::from_toml_str(&c.text, &c.path())?)
+}
+
+/// Calibration parameters: the flag's file, else the shipped `calib.toml` (the source is returned for validation
+/// messages after the caller's overrides).
+pub fn calib(flag: Option<&Path>) -> Result<(calib::CalibConfig, PathBuf)> {
+    let c = flag_or_shipped(flag, "calib.toml")?;
+    Ok((calib::CalibConfig::from_toml_str(&c.text, &c.path())?, c.path()))
+}
+
+/// `humanoid config`.
+#[derive(Debug, clap::Args)]
+pub struct ConfigArgs {
+    #[command(subcommand)]
+    pub command: ConfigCommand,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum ConfigCommand {
+    /// Where each shipped config is read from (HUMANOID_CONFIG_DIR or built in).
+    List {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print one shipped config (e.g. `humanoid config show gait.toml`).
+    Show { name: String },
+    /// Write every shipped config into DIR (for editing; then `export HUMANOID_CONFIG_DIR=DIR`). Existing files are
+    /// kept unless --force.
+    Export {
+        dir: PathBuf,
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+pub fn run(a: &ConfigArgs) -> Result<()> {
+    match &a.command {
+        ConfigCommand::List { json } => {
+            let rows: Vec<(String, String)> = SHIPPED
+                .iter()
+                .map(|(n, _)| (n.to_string(), shipped(n).map_or_else(|e| format!("error: {e:#}"), |c| c.name())))
+                .collect();
+            if *json {
+                let m: serde_json::Map<String, serde_json::Value> =
+                    rows.into_iter().map(|(n, s)| (n, serde_json::Value::String(s))).collect();
+                println!("{}", serde_json::Value::Object(m));
+            } else {
+                let dir = std::env::var(DIR_ENV).unwrap_or_default();
+                println!("{DIR_ENV} = {}", if dir.is_empty() { "(not set)".into() } else { dir });
+                for (n, s) in rows {
+                    println!("{n:28} {s}");
+                }
+                if let Some(u) = user_dir() {
+                    println!("the robot's calibration: {}", u.join("calibration.toml").display());
+                }
+            }
+            Ok(())
+        }
+        ConfigCommand::Show { name } => {
+            print!("{}", shipped(name)?.text);
+            Ok(())
+        }
+        ConfigCommand::Export { dir, force } => {
+            let mut written = 0;
+            for (n, text) in SHIPPED {
+                let p = dir.join(n);
+                if p.exists() && !force {
+                    eprintln!("kept {} (exists; --force overwrites)", p.display());
+                    continue;
+                }
+                if let Some(parent) = p.parent() {
+                    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+                }
+                let tmp = p.with_extension("toml.tmp");
+                std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+                std::fs::rename(&tmp, &p).with_context(|| format!("writing {}", p.display()))?;
+                written += 1;
+            }
+            eprintln!(
+                "wrote {written} configs to {}; use them with: export {DIR_ENV}={}",
+                dir.display(),
+                dir.display()
+            );
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_file_of_the_config_folder_is_shipped() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
+        let mut on_disk = Vec::new();
+        for sub in ["", "worlds/"] {
+            for e in std::fs::read_dir(root.join(sub)).unwrap() {
+                let p = e.unwrap().path();
+                if p.extension().is_some_and(|x| x == "toml") {
+                    on_disk.push(format!("{sub}{}", p.file_name().unwrap().to_string_lossy()));
+                }
+            }
+        }
+        on_disk.sort();
+        let mut shipped: Vec<String> = SHIPPED.iter().map(|(n, _)| n.to_string()).collect();
+        shipped.sort();
+        assert_eq!(on_disk, shipped, "config/ and configs::SHIPPED must list the same files");
+        for (n, text) in SHIPPED {
+            let disk = std::fs::read_to_string(root.join(n)).unwrap();
+            assert_eq!(&disk, text, "{n}");
+        }
+    }
+
+    #[test]
+    fn relative_paths_resolve_against_the_file_or_the_shipped_set() {
+        let r = resolve(None, Path::new("robot.toml")).unwrap();
+        assert!(matches!(r.source, Source::BuiltIn("robot.toml")) || matches!(r.source, Source::File(_)));
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("robot.toml"), "x").unwrap();
+        let r = resolve(Some(dir.path()), Path::new("robot.toml")).unwrap();
+        assert_eq!(r.text, "x");
+        let e = format!("{:#}", resolve(Some(dir.path()), Path::new("nope.toml")).unwrap_err());
+        assert!(e.contains("nope.toml"), "{e}");
+        let e = format!("{:#}", shipped("nope.toml").unwrap_err());
+        assert!(e.contains("robot.toml"), "lists the shipped names: {e}");
+        assert!(world_names().contains(&"lab"));
+        assert!(world("lab").unwrap().text.contains('['));
+    }
+}
