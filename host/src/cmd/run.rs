@@ -10,8 +10,11 @@ use anyhow::{Context, Result, bail};
 use gait::WalkCommand;
 
 use crate::cmd::servo::{Connection, open_bus};
+use crate::configs;
 use crate::runtime::config::RuntimeConfig;
-use crate::runtime::control::{self, BusSource, FaultAt, RunOptions};
+use crate::runtime::control::AfterTrip;
+use crate::runtime::faults::FaultAt;
+use crate::runtime::session::{self, BusSource, GaitMode, RunOptions};
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
@@ -52,7 +55,8 @@ pub struct RunArgs {
     /// Walk commands at walk times: `T:FORWARD_M_S,LATERAL_M` (repeatable), e.g. `--cmd 1:0.06,0 --cmd 8:0,0`.
     #[arg(long = "cmd", value_name = "T:V,L", allow_hyphen_values = true)]
     pub cmd: Vec<String>,
-    /// Inject a fault into the simulated bus: `ID:KIND[@T]`, KIND no-reply|overload|overheat|voltage|late=S|clear.
+    /// Inject a fault into the simulation at T s: a servo `ID:no-reply|overload|overheat|voltage|late=S|clear[@T]`,
+    /// the camera bracket `camera:bend=1.0deg[,axis=X/Y/Z][@T]`, the IMU `imu:impact=6g[@T]`.
     #[arg(long, requires = "sim")]
     pub fault: Vec<String>,
     /// No ROS 2 node (the log and the loop only).
@@ -82,10 +86,7 @@ fn parse_cmd(s: &str) -> Result<(f64, WalkCommand)> {
 }
 
 pub fn run(args: &RunArgs) -> Result<()> {
-    let (mut cfg, text) = match &args.config {
-        Some(p) => RuntimeConfig::load(p)?,
-        None => RuntimeConfig::shipped()?,
-    };
+    let (mut cfg, text) = RuntimeConfig::load_or_shipped(args.config.as_deref())?;
     if let Some(s) = args.speed {
         cfg.clock.sim_speed = s;
     }
@@ -101,14 +102,18 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     let script = args.cmd.iter().map(|c| parse_cmd(c)).collect::<Result<Vec<_>>>()?;
     let faults = args.fault.iter().map(|f| FaultAt::parse(f)).collect::<Result<Vec<_>>>()?;
+    let robot = cfg.open(&cfg.files.robot)?;
+    let model =
+        kinematics::RobotModel::from_toml_str(&robot.text).with_context(|| format!("robot {}", robot.name()))?;
+    let gait = cfg.open(&cfg.files.gait)?;
+    let gait_cfg = gait::GaitConfig::from_toml_str(&gait.text).with_context(|| format!("gait {}", gait.name()))?;
     let source = if args.physics {
-        let config = match &args.physics_config {
-            Some(p) => p.clone(),
-            None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config/physics.toml"),
-        };
-        BusSource::Physics { faults, config }
+        BusSource::Physics {
+            config: configs::flag_or_shipped(args.physics_config.as_deref(), "physics.toml")?,
+            push: None,
+        }
     } else if args.sim {
-        BusSource::Sim { faults }
+        BusSource::Sim
     } else if let Some(port) = &args.port {
         let conn = Connection {
             port: Some(port.clone()),
@@ -119,7 +124,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
             retries: cfg.bus.retries,
             backend: crate::cmd::servo::Backend::Native,
         };
-        BusSource::Open(open_bus(&conn)?.bus)
+        let open = open_bus(&conn)?;
+        BusSource::Open { bus: open.bus, keep: open.server.map(|s| Box::new(s) as Box<dyn std::any::Any>) }
     } else {
         bail!("say where the servos are: --sim, or --port /dev/ttyUSB0");
     };
@@ -134,18 +140,29 @@ pub fn run(args: &RunArgs) -> Result<()> {
         }
     }
     eprintln!("humanoid run: started ({})", if args.sim { "sim" } else { "robot" });
-    let summary = control::run(RunOptions {
+    let balance = gait_cfg.balance.clone();
+    let out = session::run(RunOptions {
         cfg,
         cfg_text: text,
+        model,
+        robot_text: robot.text,
+        gait_cfg,
+        gait_mode: GaitMode::Online { script },
         source,
+        faults,
+        after_trip: AfterTrip::Hold,
+        // A recording's IMU is not the robot's: no feedback from it.
+        balance: args.sensors_from.is_none().then_some(balance),
         duration: args.duration,
         log: args.mcap.clone(),
-        script,
         stop,
         ros: !args.no_ros,
+        sensors: true,
         sensors_from: args.sensors_from.clone(),
         sensors_start: args.sensors_start,
+        keep_records: false,
     })?;
+    let summary = out.summary;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {

@@ -253,7 +253,8 @@ fn sim_config(c: &Connection, servos: u8, pacing: bool) -> SimBusConfig {
 /// An open bus, and the simulator serving it when it runs on a pty (dropped after the bus).
 pub struct OpenBus {
     pub bus: Box<dyn ServoBus>,
-    _server: Option<PtyServer>,
+    /// The simulator on a pty a `--sim --backend vendor` bus talks to (it must live as long as the bus).
+    pub server: Option<PtyServer>,
 }
 
 #[cfg(feature = "vendor-sdk")]
@@ -278,19 +279,19 @@ pub fn open_bus(c: &Connection) -> Result<OpenBus> {
         }
         (Backend::Native, true, _) => {
             let bus = hil_sim::shared_bus(&sim_config(c, 18, true), &ServoParams::default());
-            Ok(OpenBus { bus: Box::new(Bus::new(SimTransport::new(bus), cfg)), _server: None })
+            Ok(OpenBus { bus: Box::new(Bus::new(SimTransport::new(bus), cfg)), server: None })
         }
         (Backend::Native, false, Some(port)) => {
-            Ok(OpenBus { bus: Box::new(Bus::new(SerialTransport::open(port, c.baud)?, cfg)), _server: None })
+            Ok(OpenBus { bus: Box::new(Bus::new(SerialTransport::open(port, c.baud)?, cfg)), server: None })
         }
         // The SDK opens a device path: give it the simulator on a pty.
         (Backend::Vendor, true, _) => {
             let sim = hil_sim::shared_bus(&sim_config(c, 18, true), &ServoParams::default());
             let server = PtyServer::spawn(sim).context("starting the simulated bus on a pty")?;
             let path = server.path().to_string_lossy().into_owned();
-            Ok(OpenBus { bus: open_vendor(&path, c.baud, &cfg)?, _server: Some(server) })
+            Ok(OpenBus { bus: open_vendor(&path, c.baud, &cfg)?, server: Some(server) })
         }
-        (Backend::Vendor, false, Some(port)) => Ok(OpenBus { bus: open_vendor(port, c.baud, &cfg)?, _server: None }),
+        (Backend::Vendor, false, Some(port)) => Ok(OpenBus { bus: open_vendor(port, c.baud, &cfg)?, server: None }),
     }
 }
 

@@ -1,64 +1,43 @@
-//! `humanoid walk`: the gait against the servos — the simulated robot (`--sim`) or the real one (`--port`).
+//! `humanoid walk`: a fixed footstep plan walked by the robot's runtime — the simulated robot (`--sim`, the
+//! kinematic twin in real time), the physics twin (`--sim --physics`, as fast as the CPU allows) or the real one
+//! (`--port`). It is `humanoid run`'s control loop (the same `Runtime`: the same servo checks, limiter, watchdog and
+//! fall detection) with the gait's plan instead of the command-steered walker.
 //!
 //! Order of events: every parameter and the whole walk are checked (the gait crate dry-runs it) before the bus is
 //! opened, so an invalid walk moves nothing; then a slow move into the gait's crouch, the walk at the control rate
-//! with one SYNC_WRITE of goals and one SYNC_READ of state per tick, and a slow settle back into the crouch. Ctrl-C
-//! stops at the next double support and settles there. Torque stays on at the end: the robot holds its crouch.
+//! (one SYNC_READ and one SYNC_WRITE per tick), and a slow settle back into the crouch. Ctrl-C stops at the next
+//! double support and settles there. A safety trip (a silent servo, an error bit, an overrun loop) or a fall ends the
+//! walk at once: the summary is printed and the command exits 1. Torque stays on at the end: the robot holds its
+//! crouch (after a fall, the fall reaction decides).
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::ValueEnum;
-use gait::{GaitConfig, GaitGenerator, GaitKind, GaitTick, Support, SwingProfile};
-use kinematics::{Joint, JointVector, RobotModel};
-use servo_ctl::{Goal, ServoBus, ServoOps, StateFields};
+use gait::{GaitConfig, GaitKind, GaitTick, SwingProfile};
+use kinematics::{Joint, RobotModel};
 
-use hil_sim::SimBusConfig;
-use hil_sim::physics::{self, PhysicsConfig, PhysicsRobot, PhysicsTransport, SharedRobot};
-use servo_ctl::Bus;
-
-use crate::cmd::servo::{Connection, OpenBus, open_bus};
-
-/// The bus a walk runs on: the one the connection flags name, or the physics robot's.
-enum HeldBus {
-    Open(OpenBus),
-    Physics(Box<Bus<PhysicsTransport>>),
-}
-
-impl HeldBus {
-    fn bus_mut(&mut self) -> &mut dyn ServoBus {
-        match self {
-            HeldBus::Open(o) => o.bus.as_mut(),
-            HeldBus::Physics(b) => b.as_mut(),
-        }
-    }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum GaitArg {
-    /// ZMP preview control (Kajita 2003).
-    Preview,
-    /// The humanoid paper's gait: ZMP ≈ COM projection, sinusoidal sway.
-    Baseline,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum SwingArg {
-    Quintic,
-    Sinusoid,
-}
+use crate::cmd::servo::{Backend, Connection, open_bus};
+use crate::configs;
+use crate::runtime::config::RuntimeConfig;
+use crate::runtime::control::{AfterTrip, GaitSource};
+use crate::runtime::faults::FaultAt;
+use crate::runtime::session::{self, BusSource, FallSummary, GaitMode, RunOptions, TickRecord};
 
 #[derive(Debug, clap::Args)]
 pub struct WalkArgs {
     #[command(flatten)]
     pub conn: Connection,
-    /// Gait parameters (default: the shipped config/gait.toml); the flags below override it.
+    /// Gait parameters (default: the shipped gait.toml); the flags below override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Robot model (default: the shipped config/robot.toml).
+    /// The runtime's settings: safety thresholds, fall detection, control (default: the shipped host.toml).
+    #[arg(long, value_name = "host.toml")]
+    pub runtime_config: Option<PathBuf>,
+    /// Robot model (default: the shipped robot.toml).
     #[arg(long)]
     pub robot: Option<PathBuf>,
     /// Number of footsteps (the last closes the feet).
@@ -92,10 +71,19 @@ pub struct WalkArgs {
     /// Time for the slow moves into and out of the crouch [s] (at least long enough for 0.5 rad/s).
     #[arg(long, default_value_t = 2.0)]
     pub crouch_time: f64,
+    /// Simulated seconds per wall second with --sim (default: 1, real time, for the kinematic twin; 0, as fast as
+    /// possible, with --physics).
+    #[arg(long, requires = "sim")]
+    pub speed: Option<f64>,
+    /// Inject a fault into the simulation: `ID:no-reply|overload|overheat|voltage|late=S|clear[@T]`,
+    /// `camera:bend=DEG[@T]`, `imu:impact=G[@T]` (T: seconds after the start).
+    #[arg(long, requires = "sim")]
+    pub fault: Vec<String>,
     /// Print one JSON summary at the end.
     #[arg(long)]
     pub json: bool,
-    /// Record the run as MCAP (ROS 2 profile, CDR). `--log` is taken by the global log filter, hence the name.
+    /// Record the run as MCAP (ROS 2 profile, CDR; written as FILE.part until the walk ends). `--log` is taken by
+    /// the global log filter, hence the name.
     #[arg(long, value_name = "run.mcap")]
     pub mcap: Option<PathBuf>,
     /// Draw the ZMP against the support polygons and the COM, from above and over time, as a PNG.
@@ -113,7 +101,7 @@ pub struct PhysicsArgs {
     /// time (as fast as the CPU allows), and the summary says whether it walked or fell.
     #[arg(long, requires = "sim")]
     pub physics: bool,
-    /// Physics parameters (default: the shipped config/physics.toml).
+    /// Physics parameters (default: the shipped physics.toml).
     #[arg(long, requires = "physics")]
     pub physics_config: Option<PathBuf>,
     /// IMU gyro feedback to the ankles and hips (gains: the gait config's `[balance]`, or the flags below).
@@ -146,13 +134,24 @@ pub struct PhysicsArgs {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum GaitArg {
+    /// ZMP preview control (Kajita 2003).
+    Preview,
+    /// The humanoid paper's gait: ZMP ≈ COM projection, sinusoidal sway.
+    Baseline,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SwingArg {
+    Quintic,
+    Sinusoid,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum OnOff {
     On,
     Off,
 }
-
-/// How long a `--push` lasts [s].
-const PUSH_DURATION_S: f64 = 0.1;
 
 /// `humanoid walk` flags for curves and the head.
 #[derive(Debug, clap::Args)]
@@ -177,68 +176,6 @@ pub struct ShapeArgs {
     pub head_pan_period: Option<f64>,
 }
 
-/// Time for the control loop: the wall clock on the robot and in the (real-time) simulator.
-trait Clock {
-    fn now(&self) -> Duration;
-    fn sleep_until(&self, t: Duration);
-}
-
-struct WallClock(Instant);
-
-impl Clock for WallClock {
-    fn now(&self) -> Duration {
-        self.0.elapsed()
-    }
-    fn sleep_until(&self, t: Duration) {
-        let now = self.now();
-        if t > now {
-            std::thread::sleep(t - now);
-        }
-    }
-}
-
-/// The physics robot's simulated time: sleeping steps the physics.
-struct SimClock(SharedRobot);
-
-impl Clock for SimClock {
-    fn now(&self) -> Duration {
-        Duration::from_nanos(physics::lock(&self.0).time_ns())
-    }
-    fn sleep_until(&self, t: Duration) {
-        physics::lock(&self.0).advance_to(t.as_nanos() as u64);
-    }
-}
-
-/// What the physics run adds to each tick: the truth, and the IMU's samples since the last tick.
-struct Truth {
-    t_world_base: nalgebra::Isometry3<f64>,
-    v_world: nalgebra::Vector3<f64>,
-    w_world: nalgebra::Vector3<f64>,
-}
-
-/// The physics side of a walk: the robot, feedback, the push, and what was recorded.
-struct PhysicsRun {
-    robot: SharedRobot,
-    balance: Option<gait::Balance>,
-    push: Option<(f64, f64)>,
-    push_done: bool,
-    walk_t0: Option<f64>,
-    imu_log: Vec<msgs::ImuSample>,
-    peak_tilt: f64,
-    fell_at: Option<f64>,
-    max_load: f64,
-    max_temp: f64,
-}
-
-/// What one tick recorded (kept in memory; the MCAP file is written after the run, outside the loop).
-struct Record {
-    t: f64,
-    target: JointVector,
-    measured: Option<JointVector>,
-    gait: Option<GaitTick>,
-    truth: Option<Truth>,
-}
-
 #[derive(Debug, Default, serde::Serialize)]
 struct Summary {
     gait: &'static str,
@@ -253,14 +190,24 @@ struct Summary {
     max_joint_speed_ratio: f64,
     tracking_rms_rad: f64,
     tracking_max_rad: f64,
-    ticks_late: usize,
-    read_errors: usize,
+    ticks_late: u64,
+    read_errors: u64,
     stopped_early: bool,
+    /// What stopped the walk early: a servo, the bus, the watchdog, the gait or a fall (null: it was not).
+    safety_trip: Option<crate::runtime::safety::Trip>,
+    /// `imu` when the robot's IMU watches for falls, `none` without one (the kinematic twin, the robot until its
+    /// IMU driver is in).
+    fall_detection: &'static str,
+    fall: Option<FallSummary>,
+    targets_clamped: u64,
+    targets_rate_limited: u64,
+    /// The loop ran under SCHED_FIFO (the robot, `control.realtime_priority`).
+    realtime: bool,
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
     physics: Option<PhysicsSummary>,
 }
 
-/// What `--physics` adds to the summary.
+/// What `--physics` adds to the summary (the simulator's truth: scoring only, the walk never reads it).
 #[derive(Debug, Default, serde::Serialize)]
 struct PhysicsSummary {
     /// Pelvis travel over the floor from the first to the last walk tick [m].
@@ -270,8 +217,8 @@ struct PhysicsSummary {
     heading_drift_deg: f64,
     /// Largest torso tilt from upright [deg], over the whole run.
     peak_tilt_deg: f64,
+    /// The simulator says it fell (physics.toml `[fall]`), and when [s after the start].
     fell: bool,
-    /// Simulated time of the fall [s after the start], when it fell.
     fell_at_s: Option<f64>,
     /// Largest |present load| of any servo, as a fraction of its rated stall torque.
     max_servo_load: f64,
@@ -285,10 +232,8 @@ struct PhysicsSummary {
 }
 
 fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
-    let mut c = match &a.config {
-        Some(p) => GaitConfig::load(p)?,
-        None => GaitConfig::default(),
-    };
+    let file = configs::flag_or_shipped(a.config.as_deref(), "gait.toml")?;
+    let mut c = GaitConfig::from_toml_str(&file.text).with_context(|| file.name())?;
     let w = &mut c.walk;
     if let Some(v) = a.steps {
         w.steps = v;
@@ -348,153 +293,164 @@ fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
     Ok(c)
 }
 
-/// The servo ids in canonical joint order.
-fn servo_ids(model: &RobotModel) -> Vec<u8> {
-    Joint::ALL.iter().map(|j| model.joint(*j).servo_id).collect()
-}
-
-struct Loop<'a> {
-    bus: &'a mut dyn ServoBus,
-    model: &'a RobotModel,
-    ids: Vec<u8>,
-    clock: Box<dyn Clock>,
-    dt: f64,
-    physics: Option<PhysicsRun>,
-    /// Servo lag feed-forward on the gait's targets (`balance.servo_lead_s` > 0).
-    lead: Option<gait::ServoLead>,
-    /// Deadline of the next tick.
-    next: Duration,
-    ticks_late: usize,
-    read_errors: usize,
-    last_target: Option<JointVector>,
-    peak_speed: f64,
-    records: Vec<Record>,
-}
-
-impl Loop<'_> {
-    /// Reads every joint; one that does not answer fails the read.
-    fn read_all(&mut self) -> Result<JointVector> {
-        let states = self.bus.sync_read_state(&self.ids, StateFields::Motion).context("reading the servos")?;
-        let mut q = JointVector::ZERO;
-        for (j, (id, r)) in Joint::ALL.iter().zip(states) {
-            let s = r.with_context(|| format!("servo {id} ({})", j.name()))?;
-            let steps = u16::try_from(s.position).with_context(|| format!("servo {id}: position {}", s.position))?;
-            q[*j] = self.model.steps_to_angle(*j, steps)?;
+/// The walk's summary from its records: ZMP against the reference, tracking (each tick's measured joints against
+/// the targets sent the tick before: what the servos had to reach), peak target speed.
+fn summarize(
+    records: &[TickRecord],
+    cfg: &GaitConfig,
+    check: Option<&gait::WalkCheck>,
+    plan: &gait::FootstepPlan,
+) -> Summary {
+    let (mut zsq, mut zn, mut min_margin) = (0.0, 0usize, f64::INFINITY);
+    let (mut tsq, mut tn, mut tmax) = (0.0, 0usize, 0.0f64);
+    let mut last_t = 0.0;
+    let mut peak = 0.0f64;
+    let dt = 1.0 / cfg.preview.control_rate_hz;
+    for w in records.windows(2) {
+        let (prev, r) = (&w[0], &w[1]);
+        if let Some(g) = &r.gait {
+            zsq += (g.zmp - g.zmp_ref).norm_squared();
+            zn += 1;
+            min_margin = min_margin.min(g.zmp_margin);
+            last_t = g.t;
         }
-        Ok(q)
-    }
-
-    /// One tick: wait for its slot, SYNC_WRITE the targets, SYNC_READ the state.
-    fn tick(&mut self, target: &JointVector, gait: Option<GaitTick>) -> Result<()> {
-        self.clock.sleep_until(self.next);
-        let t = self.clock.now().as_secs_f64();
-        let mut corrected = match (&mut self.lead, &gait) {
-            (Some(l), Some(_)) => self.model.clamp_to_limits(&l.apply(target, self.dt)),
-            _ => *target,
-        };
-        let mut truth = None;
-        if let Some(ph) = &mut self.physics {
-            let mut r = physics::lock(&ph.robot);
-            let imu = r.take_imu();
-            if let (Some(b), Some(g)) = (&mut ph.balance, &gait)
-                && !imu.is_empty()
-            {
-                let q = b.apply(&corrected, imu.iter().map(|s| s.angular_velocity), self.dt, g.support);
-                corrected = self.model.clamp_to_limits(&q);
-            }
-            ph.imu_log.extend(imu);
-            if gait.is_some() && ph.walk_t0.is_none() {
-                ph.walk_t0 = Some(t);
-            }
-            if let (Some((impulse, at)), Some(t0)) = (ph.push, ph.walk_t0)
-                && !ph.push_done
-                && t - t0 >= at
-            {
-                r.push(&nalgebra::Vector3::new(0.0, impulse / PUSH_DURATION_S, 0.0), PUSH_DURATION_S);
-                ph.push_done = true;
-            }
-            let (v, w) = r.base_velocity();
-            let (tilt, fallen) = (r.tilt(), r.fallen());
-            ph.peak_tilt = ph.peak_tilt.max(tilt);
-            if fallen && ph.fell_at.is_none() {
-                ph.fell_at = Some(t);
-            }
-            let (load, temp) = r.servo_extremes();
-            ph.max_load = ph.max_load.max(load);
-            ph.max_temp = ph.max_temp.max(temp);
-            truth = Some(Truth { t_world_base: r.t_world_base(), v_world: v, w_world: w });
-        }
-        let target = &corrected;
-        let steps = self.model.angles_to_steps(target).context("targets to servo steps")?;
-        let goals: Vec<Goal> = self.ids.iter().zip(steps).map(|(&id, s)| Goal::position(id, s as i32)).collect();
-        self.bus.sync_write_goals(&goals).context("writing goals")?;
-        let states = self.bus.sync_read_state(&self.ids, StateFields::Motion).context("reading the servos")?;
-        let mut measured = JointVector::ZERO;
-        let mut complete = true;
-        for (j, (_, r)) in Joint::ALL.iter().zip(states) {
-            match r.ok().and_then(|s| u16::try_from(s.position).ok()).map(|p| self.model.steps_to_angle(*j, p)) {
-                Some(Ok(q)) => measured[*j] = q,
-                _ => {
-                    complete = false;
-                    self.read_errors += 1;
-                }
-            }
-        }
-        if let Some(prev) = self.last_target {
+        if let (Some(m), Some(target)) = (&r.measured, &prev.sent)
+            && r.gait.is_some()
+        {
             for j in Joint::ALL {
-                self.peak_speed = self.peak_speed.max((target[j] - prev[j]).abs() / self.dt);
+                let e = m[j] - target[j];
+                tsq += e * e;
+                tmax = tmax.max(e.abs());
+                tn += 1;
             }
         }
-        self.last_target = Some(*target);
-        self.records.push(Record { t, target: *target, measured: complete.then_some(measured), gait, truth });
-        let step = Duration::from_secs_f64(self.dt);
-        self.next += step;
-        let now = self.clock.now();
-        if now > self.next {
-            // Missed: count it and start the next tick now rather than bursting to catch up.
-            self.ticks_late += 1;
-            self.next = now;
+        if let (Some(a), Some(b)) = (&prev.sent, &r.sent) {
+            for j in Joint::ALL {
+                peak = peak.max((b[j] - a[j]).abs() / dt);
+            }
         }
-        Ok(())
     }
+    let steps = plan.steps.iter().filter(|s| s.t_land <= last_t).count();
+    let duration = match (records.first(), records.last()) {
+        (Some(a), Some(b)) => b.t - a.t + dt,
+        _ => 0.0,
+    };
+    Summary {
+        gait: match cfg.walk.gait {
+            GaitKind::Preview => "preview",
+            GaitKind::Baseline => "baseline",
+        },
+        steps,
+        duration_s: duration,
+        ticks: records.len(),
+        control_rate_hz: cfg.preview.control_rate_hz,
+        zmp_rms_mm: (zsq / zn.max(1) as f64).sqrt() * 1e3,
+        min_zmp_margin_mm: if zn > 0 { min_margin * 1e3 } else { 0.0 },
+        cart_zmp_rms_single_support_mm: check.map_or(0.0, |c| c.cart_zmp_rms_single_support * 1e3),
+        max_joint_speed_ratio: peak / cfg.limits.max_joint_speed,
+        tracking_rms_rad: (tsq / tn.max(1) as f64).sqrt(),
+        tracking_max_rad: tmax,
+        ..Summary::default()
+    }
+}
 
-    /// A smooth (smoothstep) move from `from` to `to`, slow enough for `max_speed`, and at least `min_time`.
-    fn ramp(&mut self, from: &JointVector, to: &JointVector, min_time: f64, max_speed: f64) -> Result<()> {
-        let dist = Joint::ALL.iter().map(|j| (to[*j] - from[*j]).abs()).fold(0.0, f64::max);
-        // Smoothstep peaks at 1.5× the mean speed.
-        let time = min_time.max(1.5 * dist / max_speed);
-        let n = (time / self.dt).ceil().max(1.0) as usize;
-        for k in 1..=n {
-            let s = k as f64 / n as f64;
-            let q = from.lerp(to, s * s * (3.0 - 2.0 * s));
-            self.tick(&q, None)?;
+/// Truth figures over the walk's ticks (physics).
+fn physics_summary(
+    records: &[TickRecord],
+    walk_from: Option<f64>,
+    walk_s: f64,
+    info: (f64, f64, bool),
+    balance: bool,
+    wall_s: f64,
+) -> PhysicsSummary {
+    let walk: Vec<&crate::runtime::plant::Truth> = records
+        .iter()
+        .filter(|r| r.gait.is_some() && walk_from.is_some_and(|w| r.t >= w))
+        .filter_map(|r| r.truth.as_ref())
+        .collect();
+    let (distance, heading) = match (walk.first(), walk.last()) {
+        (Some(a), Some(b)) => {
+            let d = b.t_world_base.translation.vector - a.t_world_base.translation.vector;
+            let yaw = |t: &crate::runtime::plant::Truth| {
+                let x = t.t_world_base.rotation * nalgebra::Vector3::x();
+                x.y.atan2(x.x)
+            };
+            let dyaw =
+                (yaw(b) - yaw(a) + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+            (d.xy().norm(), dyaw.to_degrees())
         }
-        Ok(())
+        _ => (0.0, 0.0),
+    };
+    let all = records.iter().filter_map(|r| r.truth.as_ref().map(|t| (r.t, t)));
+    let (mut peak_tilt, mut fell_at, mut max_load, mut max_temp) = (0.0f64, None, 0.0f64, f64::NEG_INFINITY);
+    for (t, tr) in all {
+        peak_tilt = peak_tilt.max(tr.tilt);
+        if tr.fallen && fell_at.is_none() {
+            fell_at = Some(t);
+        }
+        max_load = max_load.max(tr.max_load);
+        max_temp = max_temp.max(tr.max_temp);
     }
+    let (dt, sim_s, pushed) = info;
+    PhysicsSummary {
+        distance_m: distance,
+        speed_mps: if walk_s > 0.0 { distance / walk_s } else { 0.0 },
+        heading_drift_deg: heading,
+        peak_tilt_deg: peak_tilt.to_degrees(),
+        fell: fell_at.is_some(),
+        fell_at_s: fell_at,
+        max_servo_load: max_load,
+        max_servo_temp_c: max_temp,
+        balance,
+        pushed,
+        wall_s,
+        real_time_factor: if wall_s > 0.0 { sim_s / wall_s } else { 0.0 },
+        physics_dt_s: dt,
+    }
+}
+
+fn balance_config(args: &WalkArgs, cfg: &GaitConfig) -> Result<Option<gait::BalanceConfig>> {
+    let pa = &args.physics;
+    if pa.balance == OnOff::Off {
+        return Ok(None);
+    }
+    let mut b = cfg.balance.clone();
+    for (flag, gain) in [
+        (pa.balance_ankle_pitch, &mut b.ankle_pitch),
+        (pa.balance_ankle_roll, &mut b.ankle_roll),
+        (pa.balance_hip_pitch, &mut b.hip_pitch),
+        (pa.balance_hip_roll, &mut b.hip_roll),
+    ] {
+        if let Some(g) = flag {
+            *gain = g;
+        }
+    }
+    b.validate().context("--balance-* gains")?;
+    Ok(Some(b))
 }
 
 pub fn run(args: &WalkArgs) -> Result<()> {
     // Everything is checked before the bus opens: a refused walk never moves a servo.
-    let model = match &args.robot {
-        Some(p) => RobotModel::load(p)?,
-        None => kinematics::default_model()?,
-    };
+    let robot = configs::flag_or_shipped(args.robot.as_deref(), "robot.toml")?;
+    let model = RobotModel::from_toml_str(&robot.text).with_context(|| format!("robot {}", robot.name()))?;
     let cfg = gait_config(args)?;
     if !(args.crouch_time.is_finite() && (0.5..=30.0).contains(&args.crouch_time)) {
         bail!("--crouch-time {} is outside 0.5..=30 s", args.crouch_time);
     }
-    let mut walker = GaitGenerator::new(&model, &cfg).context("the walk was refused before any motion")?;
-    let check = walker.check().copied();
-    let initial = walker.initial_posture();
-
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // A second handler cannot be installed in one process; the walk then only stops at its end.
-        if let Err(e) = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst)) {
-            tracing::warn!("Ctrl-C handler: {e}");
-        }
+    let generator = gait::GaitGenerator::new(&model, &cfg).context("the walk was refused before any motion")?;
+    let check = generator.check().copied();
+    let (mut rcfg, rtext) = RuntimeConfig::load_or_shipped(args.runtime_config.as_deref())?;
+    rcfg.control.crouch_time_s = args.crouch_time;
+    let physics = args.physics.physics;
+    let speed = args.speed.unwrap_or(if physics { 0.0 } else { 1.0 });
+    rcfg.clock.sim_speed = speed;
+    if let Some(rd) = args.conn.return_delay_us {
+        rcfg.sim.return_delay_us = rd;
     }
+    rcfg.validate()?;
+    let balance = balance_config(args, &cfg)?;
+    let push = args.physics.push.as_deref().map(parse_push).transpose()?;
+    let faults = args.fault.iter().map(|f| FaultAt::parse(f)).collect::<Result<Vec<_>>>()?;
 
     let mut conn = args.conn.clone();
     if conn.sim && conn.return_delay_us.is_none() {
@@ -502,81 +458,77 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         // configured with 0, and so is its twin.
         conn.return_delay_us = Some(0);
     }
-    let wall0 = Instant::now();
-    let (mut open, physics) = if args.physics.physics {
-        let run = physics_run(args, &model, &initial, &cfg.balance)?;
-        let bus = Bus::new(PhysicsTransport::new(run.robot.clone()), PhysicsTransport::bus_config());
-        (HeldBus::Physics(Box::new(bus)), Some(run))
+    let source = if physics {
+        BusSource::Physics {
+            config: configs::flag_or_shipped(args.physics.physics_config.as_deref(), "physics.toml")?,
+            push,
+        }
+    } else if conn.sim && conn.backend == Backend::Native {
+        BusSource::Sim
     } else {
-        (HeldBus::Open(open_bus(&conn)?), None)
-    };
-    let clock: Box<dyn Clock> = match &physics {
-        Some(run) => Box::new(SimClock(run.robot.clone())),
-        None => Box::new(WallClock(Instant::now())),
-    };
-    let mut lp = Loop {
-        bus: open.bus_mut(),
-        model: &model,
-        ids: servo_ids(&model),
-        clock,
-        physics,
-        lead: (cfg.balance.servo_lead_s > 0.0).then(|| gait::ServoLead::new(cfg.balance.servo_lead_s)),
-        dt: walker.dt(),
-        next: Duration::ZERO,
-        ticks_late: 0,
-        read_errors: 0,
-        last_target: None,
-        peak_speed: 0.0,
-        records: Vec::with_capacity(walker.len_ticks() + 1000),
-    };
-    let start = lp.read_all().context("before moving, every servo must answer")?;
-    // A joint read a step past its limit is commanded from the limit (goals outside the limits are refused).
-    let start = model.clamp_to_limits(&start);
-    let slow = 0.5; // rad/s into and out of the crouch
-    lp.ramp(&start, &initial, args.crouch_time, slow)?;
-
-    let walk_from = lp.records.len();
-    let t_walk = lp.clock.now();
-    let mut stopped_early = false;
-    let mut last: Option<GaitTick> = None;
-    while let Some(tick) = walker.next_tick()? {
-        let q = tick.q;
-        let ds = tick.support == Support::Double;
-        last = Some(tick.clone());
-        lp.tick(&q, Some(tick))?;
-        if ds && stop.load(Ordering::SeqCst) {
-            stopped_early = true;
-            break;
+        // The robot (--port), or the vendor SDK against the twin on a pty (--sim --backend vendor): the wall clock.
+        if conn.sim && !faults.is_empty() {
+            bail!("--fault needs the in-process twin (--sim with the native backend)");
         }
-        if lp.physics.as_ref().is_some_and(|p| p.fell_at.is_some()) {
-            // Fallen: the walk is over; a second of lying there shows where it ended.
-            stopped_early = true;
-            break;
+        let open = open_bus(&conn)?;
+        BusSource::Open { bus: open.bus, keep: open.server.map(|s| Box::new(s) as Box<dyn std::any::Any>) }
+    };
+
+    let stop = Arc::new(AtomicU32::new(0));
+    {
+        let stop = stop.clone();
+        // A second handler cannot be installed in one process; the walk then only stops at its end.
+        if let Err(e) = ctrlc::set_handler(move || {
+            stop.fetch_add(1, Ordering::SeqCst);
+        }) {
+            tracing::warn!("Ctrl-C handler: {e}");
         }
     }
-    let walk_s = (lp.clock.now() - t_walk).as_secs_f64();
-    let walk_to = lp.records.len();
-    if let Some(last) = &last {
-        let settle = walker.settle_posture(last)?;
-        lp.ramp(&last.q, &settle, if stopped_early { 1.0 } else { 0.5 }, slow)?;
-    }
-
-    let mut summary = summarize(&lp, walk_from..walk_to, &cfg, check.as_ref(), walk_s, stopped_early, walker.plan());
-    let imu_log = lp.physics.as_mut().map(|p| std::mem::take(&mut p.imu_log)).unwrap_or_default();
-    if let Some(ph) = &lp.physics {
-        summary.physics =
-            Some(physics_summary(ph, &lp.records[walk_from..walk_to], walk_s, wall0.elapsed().as_secs_f64()));
-    }
-    let records = std::mem::take(&mut lp.records);
-    drop(lp);
-    drop(open);
     let bench = args.physics.bench;
+    let wall0 = Instant::now();
+    let out = session::run(RunOptions {
+        cfg: rcfg,
+        cfg_text: rtext,
+        model,
+        robot_text: robot.text,
+        gait_cfg: cfg.clone(),
+        gait_mode: GaitMode::Plan,
+        source,
+        faults,
+        // A second of lying there (or holding) shows where it ended.
+        after_trip: AfterTrip::End { after_s: 1.0 },
+        balance: balance.clone(),
+        duration: None,
+        log: args.mcap.clone().filter(|_| !bench),
+        stop,
+        ros: false,
+        sensors: false,
+        sensors_from: None,
+        sensors_start: 0.0,
+        keep_records: true,
+    })?;
+    let wall_s = wall0.elapsed().as_secs_f64();
+    let GaitSource::Plan(generator) = &out.gait else { bail!("a walk runs a footstep plan") };
+    let rs = &out.summary;
+    let mut summary = summarize(&out.records, &cfg, check.as_ref(), generator.plan());
+    summary.walk_s = rs.walk_s;
+    summary.ticks_late = rs.deadline_misses;
+    summary.read_errors = rs.read_errors;
+    summary.stopped_early = rs.stopped_by == "signal" || rs.safety_trip.is_some();
+    summary.safety_trip = rs.safety_trip.clone();
+    summary.fall_detection = rs.fall_detection;
+    summary.fall = rs.fall.clone();
+    summary.targets_clamped = rs.targets_clamped;
+    summary.targets_rate_limited = rs.targets_rate_limited;
+    summary.realtime = rs.realtime;
+    if let Some(info) = out.physics {
+        summary.physics = Some(physics_summary(&out.records, out.walk_start_s, rs.walk_s, info, rs.balance, wall_s));
+    }
     if let Some(path) = args.mcap.as_ref().filter(|_| !bench) {
-        write_mcap(path, &model, &records, &imu_log).with_context(|| format!("writing {}", path.display()))?;
         eprintln!("log: {}", path.display());
     }
     if let Some(path) = args.plot.as_ref().filter(|_| !bench) {
-        write_plot(path, &walker, &records).with_context(|| format!("drawing {}", path.display()))?;
+        write_plot(path, &out.gait, &out.records).with_context(|| format!("drawing {}", path.display()))?;
         eprintln!("plot: {}", path.display());
     }
     if let Some(p) = &summary.physics
@@ -589,11 +541,14 @@ pub fn run(args: &WalkArgs) -> Result<()> {
     } else {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     }
+    if let Some(t) = &summary.safety_trip {
+        bail!("the walk was stopped by a safety trip: {t}");
+    }
     Ok(())
 }
 
 /// Parses `--push IMPULSE@T`.
-fn parse_push(s: &str) -> Result<(f64, f64)> {
+fn parse_push(s: &str) -> Result<crate::runtime::plant::Push> {
     let (a, b) = s.split_once('@').with_context(|| format!("--push {s}: expected IMPULSE@T, e.g. 0.5@3"))?;
     let impulse: f64 = a.trim().parse().with_context(|| format!("--push {s}: impulse `{a}` is not a number"))?;
     let at: f64 = b.trim().parse().with_context(|| format!("--push {s}: time `{b}` is not a number"))?;
@@ -606,241 +561,9 @@ fn parse_push(s: &str) -> Result<(f64, f64)> {
     Ok((impulse, at))
 }
 
-/// The physics robot for `--physics`, standing in the walk's crouch (so the walk starts from rest on the floor).
-fn physics_run(
-    args: &WalkArgs,
-    model: &RobotModel,
-    initial: &JointVector,
-    balance: &gait::BalanceConfig,
-) -> Result<PhysicsRun> {
-    let pa = &args.physics;
-    let cfg = match &pa.physics_config {
-        Some(p) => PhysicsConfig::load(p)?,
-        None => {
-            let shipped = workspace_config("physics.toml");
-            if shipped.exists() { PhysicsConfig::load(&shipped)? } else { PhysicsConfig::default() }
-        }
-    };
-    let sensors = workspace_config("sensors.toml");
-    let imu = if sensors.exists() {
-        hil_sim::sensors::SensorsConfig::load(&sensors)?.imu
-    } else {
-        hil_sim::sensors::config::ImuConfig::default()
-    };
-    let mut bcfg = balance.clone();
-    for (flag, gain) in [
-        (pa.balance_ankle_pitch, &mut bcfg.ankle_pitch),
-        (pa.balance_ankle_roll, &mut bcfg.ankle_roll),
-        (pa.balance_hip_pitch, &mut bcfg.hip_pitch),
-        (pa.balance_hip_roll, &mut bcfg.hip_roll),
-    ] {
-        if let Some(g) = flag {
-            *gain = g;
-        }
-    }
-    bcfg.validate().context("--balance-* gains")?;
-    let push = pa.push.as_deref().map(parse_push).transpose()?;
-    let bus_cfg = SimBusConfig { servos: 18, baud: args.conn.baud, return_delay_us: Some(0), pacing: true };
-    let robot = PhysicsRobot::new(model, &cfg, &bus_cfg, &imu, initial)?.shared();
-    Ok(PhysicsRun {
-        robot,
-        balance: (pa.balance == OnOff::On && bcfg.has_feedback()).then(|| gait::Balance::new(&bcfg)),
-        push,
-        push_done: false,
-        walk_t0: None,
-        imu_log: Vec::new(),
-        peak_tilt: 0.0,
-        fell_at: None,
-        max_load: 0.0,
-        max_temp: f64::NEG_INFINITY,
-    })
-}
-
-/// A shipped config file: `config/NAME` of the workspace this binary was built in.
-fn workspace_config(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("config").join(name)
-}
-
-fn physics_summary(ph: &PhysicsRun, walk: &[Record], walk_s: f64, wall_s: f64) -> PhysicsSummary {
-    let truths: Vec<&Truth> = walk.iter().filter_map(|r| r.truth.as_ref()).collect();
-    let (distance, heading) = match (truths.first(), truths.last()) {
-        (Some(a), Some(b)) => {
-            let d = b.t_world_base.translation.vector - a.t_world_base.translation.vector;
-            let yaw = |t: &Truth| {
-                let x = t.t_world_base.rotation * nalgebra::Vector3::x();
-                x.y.atan2(x.x)
-            };
-            let dyaw =
-                (yaw(b) - yaw(a) + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
-            (d.xy().norm(), dyaw.to_degrees())
-        }
-        _ => (0.0, 0.0),
-    };
-    let r = physics::lock(&ph.robot);
-    let sim_s = r.time();
-    PhysicsSummary {
-        distance_m: distance,
-        speed_mps: if walk_s > 0.0 { distance / walk_s } else { 0.0 },
-        heading_drift_deg: heading,
-        peak_tilt_deg: ph.peak_tilt.to_degrees(),
-        fell: ph.fell_at.is_some() || r.fallen(),
-        fell_at_s: ph.fell_at,
-        max_servo_load: ph.max_load,
-        max_servo_temp_c: ph.max_temp,
-        balance: ph.balance.is_some(),
-        pushed: ph.push_done,
-        wall_s,
-        real_time_factor: if wall_s > 0.0 { sim_s / wall_s } else { 0.0 },
-        physics_dt_s: r.dt(),
-    }
-}
-
-fn summarize(
-    lp: &Loop<'_>,
-    walk: std::ops::Range<usize>,
-    cfg: &GaitConfig,
-    check: Option<&gait::WalkCheck>,
-    walk_s: f64,
-    stopped_early: bool,
-    plan: &gait::FootstepPlan,
-) -> Summary {
-    let recs = &lp.records[walk.clone()];
-    let (mut zsq, mut zn, mut min_margin) = (0.0, 0usize, f64::INFINITY);
-    let (mut tsq, mut tn, mut tmax) = (0.0, 0usize, 0.0f64);
-    let mut last_t = 0.0;
-    for r in recs {
-        if let Some(g) = &r.gait {
-            zsq += (g.zmp - g.zmp_ref).norm_squared();
-            zn += 1;
-            min_margin = min_margin.min(g.zmp_margin);
-            last_t = g.t;
-        }
-        if let Some(m) = &r.measured {
-            for j in Joint::ALL {
-                let e = m[j] - r.target[j];
-                tsq += e * e;
-                tmax = tmax.max(e.abs());
-                tn += 1;
-            }
-        }
-    }
-    let steps = plan.steps.iter().filter(|s| s.t_land <= last_t).count();
-    let duration = match (lp.records.first(), lp.records.last()) {
-        (Some(a), Some(b)) => b.t - a.t + lp.dt,
-        _ => 0.0,
-    };
-    Summary {
-        gait: match cfg.walk.gait {
-            GaitKind::Preview => "preview",
-            GaitKind::Baseline => "baseline",
-        },
-        steps,
-        duration_s: duration,
-        walk_s,
-        ticks: lp.records.len(),
-        control_rate_hz: cfg.preview.control_rate_hz,
-        zmp_rms_mm: (zsq / zn.max(1) as f64).sqrt() * 1e3,
-        min_zmp_margin_mm: if zn > 0 { min_margin * 1e3 } else { 0.0 },
-        cart_zmp_rms_single_support_mm: check.map_or(0.0, |c| c.cart_zmp_rms_single_support * 1e3),
-        max_joint_speed_ratio: lp.peak_speed / cfg.limits.max_joint_speed,
-        tracking_rms_rad: (tsq / tn.max(1) as f64).sqrt(),
-        tracking_max_rad: tmax,
-        ticks_late: lp.ticks_late,
-        read_errors: lp.read_errors,
-        stopped_early,
-        physics: None,
-    }
-}
-
-fn write_mcap(path: &std::path::Path, model: &RobotModel, records: &[Record], imu: &[msgs::ImuSample]) -> Result<()> {
-    use msgs::ros::geometry_msgs::{Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3};
-    use msgs::ros::sensor_msgs::JointState;
-    use msgs::ros::std_msgs::Header;
-    use msgs::ros::tf2_msgs::TFMessage;
-    use msgs::{McapWriter, Qos, Stamp};
-
-    let mut w = McapWriter::create(path)?;
-    let joint_states = w.add_topic::<JointState>("/joint_states", Qos::Reliable)?;
-    let joint_targets = w.add_topic::<JointState>("/joint_targets", Qos::Reliable)?;
-    let com = w.add_topic::<PoseStamped>("/gait/com", Qos::Reliable)?;
-    let zmp = w.add_topic::<PoseStamped>("/gait/zmp", Qos::Reliable)?;
-    let zmp_ref = w.add_topic::<PoseStamped>("/gait/zmp_ref", Qos::Reliable)?;
-    let tf = w.add_topic::<TFMessage>("/tf", Qos::Reliable)?;
-    let physics = records.iter().any(|r| r.truth.is_some());
-    let imu_topic =
-        physics.then(|| w.add_topic::<msgs::ros::sensor_msgs::Imu>("/imu/data", Qos::Reliable)).transpose()?;
-    let odom_topic = physics
-        .then(|| w.add_topic::<msgs::ros::nav_msgs::Odometry>("/ground_truth/odom", Qos::Reliable))
-        .transpose()?;
-    let names: Vec<String> = Joint::ALL.iter().map(|j| j.name().to_string()).collect();
-    let t0 = records.first().map_or(0.0, |r| r.t);
-    for r in records {
-        let stamp = Stamp::from_secs_f64(r.t - t0);
-        let header = |frame: &str| Header { stamp: stamp.to_ros(), frame_id: frame.into() };
-        let js = |q: &JointVector| JointState {
-            header: header(""),
-            name: names.clone(),
-            position: q.as_array().to_vec(),
-            velocity: Vec::new(),
-            effort: Vec::new(),
-        };
-        w.write(joint_targets, stamp, &js(&r.target))?;
-        if let Some(m) = &r.measured {
-            w.write(joint_states, stamp, &js(m))?;
-        }
-        if let (Some(tr), Some(topic)) = (&r.truth, odom_topic) {
-            let inv = tr.t_world_base.rotation.inverse();
-            let odom = msgs::convert::odometry(
-                stamp,
-                "world",
-                "base",
-                &tr.t_world_base,
-                &(inv * tr.v_world),
-                &(inv * tr.w_world),
-            );
-            w.write(topic, stamp, &odom)?;
-        }
-        let Some(g) = &r.gait else { continue };
-        let point = |x: f64, y: f64, z: f64| PoseStamped {
-            header: header("odom"),
-            pose: Pose { position: Point { x, y, z }, orientation: Quaternion::default() },
-        };
-        w.write(com, stamp, &point(g.com.x, g.com.y, g.com.z))?;
-        w.write(zmp, stamp, &point(g.zmp.x, g.zmp.y, 0.0))?;
-        w.write(zmp_ref, stamp, &point(g.zmp_ref.x, g.zmp_ref.y, 0.0))?;
-        let tr = |parent: &str, child: &str, p: nalgebra::Vector3<f64>| TransformStamped {
-            header: header(parent),
-            child_frame_id: child.into(),
-            transform: Transform { translation: Vector3 { x: p.x, y: p.y, z: p.z }, rotation: Quaternion::default() },
-        };
-        // The pelvis in odom (upright by construction), and the feet from the measured joints when there are any.
-        let mut transforms = vec![tr("odom", "base", g.pelvis)];
-        let q = r.measured.as_ref().unwrap_or(&r.target);
-        for (side, name) in [(kinematics::Side::Left, "l_foot"), (kinematics::Side::Right, "r_foot")] {
-            let t = model.t_base_foot(side, q);
-            let rq = t.rotation.quaternion();
-            let mut ts = tr("base", name, t.translation.vector);
-            ts.transform.rotation = Quaternion { x: rq.i, y: rq.j, z: rq.k, w: rq.w };
-            transforms.push(ts);
-        }
-        w.write(tf, stamp, &TFMessage { transforms })?;
-    }
-    if let Some(topic) = imu_topic {
-        for sample in imu {
-            // The IMU runs on the simulation's clock from its start; the log's stamps start at the first tick.
-            let st = Stamp::from_secs_f64((sample.stamp.as_secs_f64() - t0).max(0.0));
-            let mut m = sample.clone();
-            m.stamp = st;
-            w.write(topic, st, &m.to_ros())?;
-        }
-    }
-    w.finish()?;
-    Ok(())
-}
-
 /// `--plot`: the ZMP against the support polygons and the COM, from above (left) and over time (right: x on top, y
 /// below). Colours: feet grey, ZMP reference green, multibody ZMP red, COM blue. Drawn with `image` (no fonts).
-fn write_plot(path: &std::path::Path, walker: &GaitGenerator, records: &[Record]) -> Result<()> {
+fn write_plot(path: &std::path::Path, walker: &GaitSource, records: &[TickRecord]) -> Result<()> {
     use image::{Rgb, RgbImage};
     const W: u32 = 1400;
     const H: u32 = 700;

@@ -14,8 +14,8 @@ use std::time::Duration;
 
 use anyhow::{Context as _, Result, anyhow};
 use crossbeam_channel::{Receiver, Sender, bounded};
-use msgs::RosMessage;
 use msgs::ros::{geometry_msgs, nav_msgs, rosgraph_msgs, sensor_msgs, tf2_msgs};
+use msgs::{Qos, RosMessage, TopicDef, topics};
 use ros2_client::{Context, MessageTypeName, Name, NodeName, NodeOptions, Publisher, QosProfile};
 
 /// A message for the bridge to publish.
@@ -31,6 +31,8 @@ pub enum RosOut {
     Com(geometry_msgs::PointStamped),
     Clock(rosgraph_msgs::Clock),
     GsPose(geometry_msgs::PoseStamped),
+    /// The camera bracket in use (latched).
+    CalibBracket(geometry_msgs::TransformStamped),
 }
 
 /// One camera frame: the image and its calibration, published together (a viewer needs both).
@@ -90,21 +92,35 @@ fn type_name<M: RosMessage>() -> MessageTypeName {
     MessageTypeName::new(pkg, ty)
 }
 
-/// `a/b/c` as a ROS name: namespace `/a/b`, base `c`.
+/// `/a/b/c` as a ROS name: namespace `/a/b`, base `c`.
 fn ros_name(topic: &str) -> Result<Name> {
-    let (ns, base) = match topic.rsplit_once('/') {
+    let t = topic.trim_start_matches('/');
+    let (ns, base) = match t.rsplit_once('/') {
         Some((ns, base)) => (format!("/{ns}"), base),
-        None => ("/".to_string(), topic),
+        None => ("/".to_string(), t),
     };
-    Name::new(&ns, base).map_err(|e| anyhow!("topic name /{topic}: {e:?}"))
+    Name::new(&ns, base).map_err(|e| anyhow!("topic name {topic}: {e:?}"))
 }
 
-fn qos() -> QosProfile {
-    use ros2_client::qos::{Durability, History, WhenFull};
-    QosProfile::publisher_default()
-        .reliability_reliable(WhenFull::Fail)
-        .durability(Durability::Volatile)
-        .history(History::KeepLast { depth: 10 })
+/// The registry's QoS as DDS QoS: reliable state topics, best-effort sensor data (ROS 2's SensorDataQoS), latched
+/// transient-local ones (`/tf_static`, the bracket in use).
+fn qos(q: Qos) -> QosProfile {
+    use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+    let base = QosProfile::publisher_default();
+    match q {
+        Qos::Reliable => base
+            .reliability_reliable(WhenFull::Fail)
+            .durability(Durability::Volatile)
+            .history(History::KeepLast { depth: 10 }),
+        Qos::SensorData => base
+            .reliability(Reliability::BestEffort)
+            .durability(Durability::Volatile)
+            .history(History::KeepLast { depth: 5 }),
+        Qos::Latched => base
+            .reliability_reliable(WhenFull::Fail)
+            .durability(Durability::TransientLocal)
+            .history(History::KeepLast { depth: 1 }),
+    }
 }
 
 struct Pubs {
@@ -118,6 +134,7 @@ struct Pubs {
     com: Publisher<geometry_msgs::PointStamped>,
     clock: Publisher<rosgraph_msgs::Clock>,
     gs_pose: Publisher<geometry_msgs::PoseStamped>,
+    calib_bracket: Publisher<geometry_msgs::TransformStamped>,
     image: Publisher<sensor_msgs::Image>,
     camera_info: Publisher<sensor_msgs::CameraInfo>,
 }
@@ -137,31 +154,34 @@ impl RosBridge {
                 NodeOptions::new().enable_rosout(false),
             )
             .map_err(|e| anyhow!("ROS 2 node: {e:?}"))?;
-        let q = qos();
-        macro_rules! publisher {
-            ($ty:ty, $name:literal) => {{
-                let topic = node
-                    .create_topic(&ros_name($name)?, type_name::<$ty>(), &q)
-                    .map_err(|e| anyhow!("topic /{}: {e:?}", $name))?;
-                node.create_publisher::<$ty>(&topic, None).map_err(|e| anyhow!("publisher /{}: {e:?}", $name))?
-            }};
+        fn publisher<M: RosMessage + serde::Serialize>(
+            node: &mut ros2_client::Node,
+            def: TopicDef<M>,
+        ) -> Result<Publisher<M>> {
+            let q = qos(def.qos);
+            let topic = node
+                .create_topic(&ros_name(def.name)?, type_name::<M>(), &q)
+                .map_err(|e| anyhow!("topic {}: {e:?}", def.name))?;
+            node.create_publisher::<M>(&topic, Some(q)).map_err(|e| anyhow!("publisher {}: {e:?}", def.name))
         }
         let pubs = Pubs {
-            joint_states: publisher!(sensor_msgs::JointState, "joint_states"),
-            imu: publisher!(sensor_msgs::Imu, "imu/data"),
-            odom: publisher!(nav_msgs::Odometry, "odom"),
-            tf: publisher!(tf2_msgs::TFMessage, "tf"),
-            tf_static: publisher!(tf2_msgs::TFMessage, "tf_static"),
-            points: publisher!(sensor_msgs::PointCloud2, "lidar/points"),
-            zmp: publisher!(geometry_msgs::PointStamped, "gait/zmp"),
-            com: publisher!(geometry_msgs::PointStamped, "gait/com"),
-            clock: publisher!(rosgraph_msgs::Clock, "clock"),
-            gs_pose: publisher!(geometry_msgs::PoseStamped, "gs/camera_pose"),
-            image: publisher!(sensor_msgs::Image, "camera/image_raw"),
-            camera_info: publisher!(sensor_msgs::CameraInfo, "camera/camera_info"),
+            joint_states: publisher(&mut node, topics::JOINT_STATES)?,
+            imu: publisher(&mut node, topics::IMU)?,
+            odom: publisher(&mut node, topics::ODOM)?,
+            tf: publisher(&mut node, topics::TF)?,
+            tf_static: publisher(&mut node, topics::TF_STATIC)?,
+            points: publisher(&mut node, topics::LIDAR_PREVIEW)?,
+            zmp: publisher(&mut node, topics::GAIT_ZMP)?,
+            com: publisher(&mut node, topics::GAIT_COM)?,
+            clock: publisher(&mut node, topics::CLOCK)?,
+            gs_pose: publisher(&mut node, topics::GS_CAMERA_POSE)?,
+            calib_bracket: publisher(&mut node, topics::CALIB_HEAD_CAMERA)?,
+            image: publisher(&mut node, topics::CAMERA_IMAGE)?,
+            camera_info: publisher(&mut node, topics::CAMERA_INFO)?,
         };
+        let q = qos(topics::CMD_WALK.qos);
         let cmd_topic = node
-            .create_topic(&ros_name("cmd_walk")?, type_name::<geometry_msgs::Twist>(), &q)
+            .create_topic(&ros_name(topics::CMD_WALK.name)?, type_name::<geometry_msgs::Twist>(), &q)
             .map_err(|e| anyhow!("topic /cmd_walk: {e:?}"))?;
         let sub = node
             .create_subscription::<geometry_msgs::Twist>(&cmd_topic, None)
@@ -247,6 +267,7 @@ fn publish(p: &Pubs, m: RosOut) {
         RosOut::Com(m) => p.com.publish(m).map_err(|e| format!("{e:?}")),
         RosOut::Clock(m) => p.clock.publish(m).map_err(|e| format!("{e:?}")),
         RosOut::GsPose(m) => p.gs_pose.publish(m).map_err(|e| format!("{e:?}")),
+        RosOut::CalibBracket(m) => p.calib_bracket.publish(m).map_err(|e| format!("{e:?}")),
     };
     if let Err(e) = r {
         // A reliable writer with a full window drops this sample rather than stall; the next one follows.

@@ -36,6 +36,12 @@ impl WallClock {
     }
 }
 
+impl Default for WallClock {
+    fn default() -> Self {
+        WallClock::new()
+    }
+}
+
 impl Clock for WallClock {
     fn now(&self) -> Stamp {
         self.epoch.add_nanos(self.start.elapsed().as_nanos() as i64)

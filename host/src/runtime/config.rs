@@ -1,11 +1,16 @@
-//! `config/host.toml`: the runtime's settings — loop rate, clock, command limits, safety thresholds, simulator,
-//! odometry, ROS 2 and the log. Every key has a default (the shipped file's values), unknown keys are errors, and
-//! every value is range-checked on load with an error that names the key. Paths are relative to the config file.
+//! `config/host.toml`: the runtime's settings — loop rate, clock, command limits, safety thresholds, fall
+//! detection, simulator, odometry, the Gaussian map, online recalibration, ROS 2 and the log. Every key has a default
+//! (the shipped file's values), unknown keys are errors, and every value is range-checked on load with an error that
+//! names the file and the key. Paths are relative to the config file; in the shipped (built-in) file they name
+//! other shipped files (see [`crate::configs`]).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
+
+use super::fall::FallConfig;
+use crate::configs::{self, ConfigText};
 
 /// The shipped `config/host.toml`.
 pub const DEFAULT_HOST_TOML: &str = include_str!("../../../config/host.toml");
@@ -18,12 +23,17 @@ pub struct RuntimeConfig {
     pub files: FilesConfig,
     pub command: gait::CommandLimits,
     pub safety: SafetyConfig,
+    pub fall: FallConfig,
     pub bus: PortConfig,
     pub sim: SimConfig,
     pub odometry: OdometryConfig,
     pub gs: GaussianConfig,
+    pub calib: CalibSection,
     pub ros: RosConfig,
     pub log: LogConfig,
+    /// The folder relative paths are resolved against: the config file's; `None` for the built-in file.
+    #[serde(skip)]
+    pub base: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -35,6 +45,9 @@ pub struct ControlConfig {
     pub crouch_time_s: f64,
     /// Every n-th tick reads voltage and temperature too (the other ticks position, speed, load).
     pub full_status_every: u32,
+    /// On the robot (wall clock), the loop thread runs under SCHED_FIFO at this priority (0: off); refused (no root,
+    /// no CAP_SYS_NICE or rtprio limit), it runs at normal priority and the summary says so.
+    pub realtime_priority: i32,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -53,6 +66,8 @@ pub struct FilesConfig {
     pub lio: Option<PathBuf>,
     /// The Gaussian map's parameters; absent: `slam::gs` defaults.
     pub gs: Option<PathBuf>,
+    /// The calibration algorithms' parameters (the online monitor's `[online]`); absent: `calib` defaults.
+    pub calib: Option<PathBuf>,
 }
 
 /// What to do once the gait is stopped by a fault.
@@ -130,6 +145,46 @@ pub struct GaussianConfig {
     pub every: u32,
     /// Write the final map here (the common 3DGS PLY layout); relative to the config file.
     pub map_out: Option<PathBuf>,
+    /// Every n-th image sent to the map is held out (tracked, not mapped) and scored against the final map at the
+    /// end (`gaussian_map.heldout_psnr_db`); 0: every image is mapped.
+    pub holdout_every: u32,
+}
+
+/// How an online update of the camera bracket is used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ApplyMode {
+    /// At once: the Gaussian map and `/tf` use it from the next image, and a clean exit writes it to `calib.file`.
+    Auto,
+    /// Only logged (`/calib/events`, the summary): the extrinsic in use never changes.
+    LogOnly,
+}
+
+/// `[calib]`: the robot's calibration file and online recalibration.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibSection {
+    /// The robot's calibration (`T_head_camera`), read at start over robot.toml's camera mount and written at a
+    /// clean exit after online updates; relative to this config's folder. Absent: `calibration.toml` in the user's
+    /// config folder (`HUMANOID_CONFIG_DIR`, else `~/.config/humanoid`).
+    pub file: Option<PathBuf>,
+    pub online: OnlineSection,
+}
+
+/// `[calib.online]`: the monitor (edge-alignment residual through the head chain), the impact detector and the
+/// damped update (the fusion supplement's Alg. S3, `calib::online`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineSection {
+    /// Run it (needs the camera and the LiDAR, and the odometry to place the LiDAR's edges).
+    pub enabled: bool,
+    pub apply: ApplyMode,
+    /// Every n-th camera image is monitored.
+    pub every: u32,
+    /// The LiDAR edges are extracted from the last `edge_frames` frames, put together by the odometry ...
+    pub edge_frames: u32,
+    /// ... and rebuilt this often [s] (the robot walks away from the ones it has).
+    pub edge_every_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -139,7 +194,7 @@ pub struct RosConfig {
     pub domain_id: u16,
     /// Only the loopback interface (a robot that talks to itself, and the tests).
     pub localhost_only: bool,
-    /// `/lidar/points` carries every n-th point of a frame.
+    /// `/lidar/preview` (ROS 2 and the log) carries every n-th point of a frame; `/livox/lidar` has them all.
     pub lidar_stride: u32,
     /// Publish `/joint_states`, `/tf`, `/gait/*` every n-th control tick.
     pub state_every: u32,
@@ -158,7 +213,7 @@ pub struct LogConfig {
 
 impl Default for ControlConfig {
     fn default() -> Self {
-        ControlConfig { rate_hz: 100.0, crouch_time_s: 2.0, full_status_every: 10 }
+        ControlConfig { rate_hz: 100.0, crouch_time_s: 2.0, full_status_every: 10, realtime_priority: 50 }
     }
 }
 
@@ -170,7 +225,7 @@ impl Default for ClockConfig {
 
 impl Default for FilesConfig {
     fn default() -> Self {
-        FilesConfig { robot: "robot.toml".into(), gait: "gait.toml".into(), lio: None, gs: None }
+        FilesConfig { robot: "robot.toml".into(), gait: "gait.toml".into(), lio: None, gs: None, calib: None }
     }
 }
 
@@ -215,7 +270,13 @@ impl Default for OdometryConfig {
 
 impl Default for GaussianConfig {
     fn default() -> Self {
-        GaussianConfig { enabled: false, scale: 0.5, every: 1, map_out: None }
+        GaussianConfig { enabled: false, scale: 0.5, every: 1, map_out: None, holdout_every: 0 }
+    }
+}
+
+impl Default for OnlineSection {
+    fn default() -> Self {
+        OnlineSection { enabled: false, apply: ApplyMode::Auto, every: 1, edge_frames: 30, edge_every_s: 1.0 }
     }
 }
 
@@ -231,6 +292,14 @@ impl Default for LogConfig {
     }
 }
 
+/// 1-based line and column of byte `offset` in `text`.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, col)
+}
+
 fn check(key: &str, value: f64, ok: bool, what: &str) -> Result<()> {
     if !(value.is_finite() && ok) {
         bail!("host config key `{key}` = {value}: {what}");
@@ -239,42 +308,62 @@ fn check(key: &str, value: f64, ok: bool, what: &str) -> Result<()> {
 }
 
 impl RuntimeConfig {
-    /// Reads, parses and validates `path`; relative paths inside are made relative to its folder.
+    /// Reads, parses and validates `path`; relative paths inside are relative to its folder.
     pub fn load(path: &Path) -> Result<(RuntimeConfig, String)> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut cfg = Self::from_toml_str(&text).with_context(|| format!("{}", path.display()))?;
-        let dir = path.parent().unwrap_or(Path::new("."));
-        cfg.resolve(dir);
-        Ok((cfg, text))
+        Self::from_config(&configs::file(path)?)
     }
 
-    /// Parses and validates (paths stay as written).
+    /// The shipped host.toml (`HUMANOID_CONFIG_DIR`'s, else the built-in one).
+    pub fn shipped() -> Result<(RuntimeConfig, String)> {
+        Self::from_config(&configs::shipped("host.toml")?)
+    }
+
+    /// `--config PATH` when given, else the shipped host.toml.
+    pub fn load_or_shipped(path: Option<&Path>) -> Result<(RuntimeConfig, String)> {
+        Self::from_config(&configs::flag_or_shipped(path, "host.toml")?)
+    }
+
+    fn from_config(c: &ConfigText) -> Result<(RuntimeConfig, String)> {
+        let mut cfg = Self::from_toml_str(&c.text).with_context(|| c.name())?;
+        cfg.base = c.dir();
+        Ok((cfg, c.text.clone()))
+    }
+
+    /// Parses and validates (paths stay as written; they resolve against the shipped set).
     pub fn from_toml_str(text: &str) -> Result<RuntimeConfig> {
-        let cfg: RuntimeConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim()))?;
+        let de = toml::Deserializer::parse(text).map_err(|e| anyhow::anyhow!("{}", e.to_string().trim()))?;
+        let cfg: RuntimeConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let at = inner
+                .span()
+                .map(|s| line_col(text, s.start))
+                .map_or(String::new(), |(l, c)| format!(" (line {l}, column {c})"));
+            anyhow::anyhow!("key `{path}`: {}{at}", inner.message())
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
 
-    /// The shipped config with its paths resolved against the workspace's `config/` folder.
-    pub fn shipped() -> Result<(RuntimeConfig, String)> {
-        let mut cfg = Self::from_toml_str(DEFAULT_HOST_TOML)?;
-        cfg.resolve(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../config"));
-        Ok((cfg, DEFAULT_HOST_TOML.to_string()))
+    /// A config file named in this one (`[files]`, `[sim]`), resolved as [`configs::resolve`] does.
+    pub fn open(&self, rel: &Path) -> Result<ConfigText> {
+        configs::resolve(self.base.as_deref(), rel)
     }
 
-    fn resolve(&mut self, dir: &Path) {
-        let abs = |p: &mut PathBuf| {
-            if p.is_relative() {
-                *p = dir.join(&*p);
-            }
-        };
-        abs(&mut self.files.robot);
-        abs(&mut self.files.gait);
-        for p in [&mut self.files.lio, &mut self.files.gs, &mut self.gs.map_out].into_iter().flatten() {
-            abs(p);
+    /// An output path named in this config: relative to its folder, or to the current one for the built-in file.
+    pub fn output_path(&self, rel: &Path) -> PathBuf {
+        match &self.base {
+            Some(d) if rel.is_relative() => d.join(rel),
+            _ => rel.to_path_buf(),
         }
-        abs(&mut self.sim.world);
-        abs(&mut self.sim.sensors);
+    }
+
+    /// Where the robot's calibration file is (see [`CalibSection::file`]); `None` when no folder is known.
+    pub fn calibration_file(&self) -> Option<PathBuf> {
+        match &self.calib.file {
+            Some(p) => Some(self.output_path(p)),
+            None => configs::user_dir().map(|d| d.join("calibration.toml")),
+        }
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -283,6 +372,25 @@ impl RuntimeConfig {
         check("control.crouch_time_s", c.crouch_time_s, (0.5..=30.0).contains(&c.crouch_time_s), "must be 0.5..=30 s")?;
         if c.full_status_every == 0 {
             bail!("host config key `control.full_status_every` = 0: must be at least 1");
+        }
+        if !(0..=99).contains(&c.realtime_priority) {
+            bail!("host config key `control.realtime_priority` = {}: must be 0 (off) ..= 99", c.realtime_priority);
+        }
+        self.fall.validate().map_err(|e| anyhow::anyhow!("host config key {e}"))?;
+        let o = &self.calib.online;
+        if o.every == 0 || o.edge_frames == 0 {
+            bail!("host config keys `calib.online.every` and `calib.online.edge_frames` must be at least 1");
+        }
+        check(
+            "calib.online.edge_every_s",
+            o.edge_every_s,
+            (0.1..=600.0).contains(&o.edge_every_s),
+            "must be 0.1..=600 s",
+        )?;
+        if o.enabled && !self.odometry.enabled {
+            bail!(
+                "host config key `calib.online.enabled` = true needs `odometry.enabled` = true (it places the LiDAR edges)"
+            );
         }
         let s = self.clock.sim_speed;
         check("clock.sim_speed", s, (0.0..=100.0).contains(&s), "must be 0 (as fast as possible) ..= 100")?;
@@ -380,5 +488,20 @@ mod tests {
         assert!(e.contains("bogus"), "{e}");
         let bad = DEFAULT_HOST_TOML.replace("max_missed_replies = 2", "max_missed_replies = 0");
         assert!(RuntimeConfig::from_toml_str(&bad).unwrap_err().to_string().contains("safety.max_missed_replies"));
+        let bad = DEFAULT_HOST_TOML.replace("rate_hz = 100.0", "rate_hz = \"fast\"");
+        let e = RuntimeConfig::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("`control.rate_hz`") && e.contains("line") && e.contains("string"), "{e}");
+        let bad = DEFAULT_HOST_TOML.replace("[calib.online]", "[calib.online]\nevry = 2");
+        let e = RuntimeConfig::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("calib.online") && e.contains("evry"), "{e}");
+    }
+
+    #[test]
+    fn a_file_error_names_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("host.toml");
+        std::fs::write(&p, "[safety]\nmax_missed_replies = \"many\"\n").unwrap();
+        let e = format!("{:#}", RuntimeConfig::load(&p).unwrap_err());
+        assert!(e.contains("host.toml") && e.contains("`safety.max_missed_replies`") && e.contains("line 2"), "{e}");
     }
 }

@@ -1,6 +1,7 @@
 //! The Gaussian map (`slam::gs`) on its own thread. The odometry thread places each camera image: the odometry pose
 //! interpolated to the image's stamp, times the head-compensated extrinsic `T_base_head(pan, tilt) · T_head_camera`
-//! (the head joints at the image), and `D_real` rendered from the odometry's local map around the camera. This
+//! (the head joints at the image; the bracket in use, which online recalibration may have just corrected), and
+//! `D_real` rendered from the odometry's local map around the camera. This
 //! thread tracks the image against the map from that prior (paper §3.4) and then maps it (§3.5–3.6), publishing the
 //! tracked camera pose on `/gs/camera_pose`.
 //!
@@ -22,7 +23,9 @@ use msgs::{Stamp, Trajectory};
 use nalgebra::{Isometry3, Point3};
 use slam::gs::{Frame, GsConfig, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
 
+use super::calibration::Bracket;
 use super::sensors::CameraShot;
+use crate::configs::ConfigText;
 
 /// What the map thread reports at the end.
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -38,9 +41,15 @@ pub struct GsSummary {
     /// How far tracking moved the camera from the odometry's prior, on average [m] and [deg].
     pub correction_m_mean: f64,
     pub correction_deg_mean: f64,
-    /// The final refinement over the keyframes before the map is written (0 when no map is written).
+    /// The final refinement over the keyframes before the map is written or scored (0 when neither).
     pub ms_final_refine: f64,
     pub map: Option<String>,
+    /// `gs.holdout_every` > 0: images tracked but not mapped, rendered from the final map and scored.
+    pub heldout: usize,
+    pub heldout_psnr_db: Option<f64>,
+    pub heldout_ssim: Option<f64>,
+    /// Each held-out image: its stamp [s, run clock] and PSNR [dB].
+    pub heldout_frames: Vec<(f64, f64)>,
 }
 
 /// One placed image for the map thread.
@@ -52,6 +61,7 @@ struct Job {
 /// The odometry thread's half: places images and hands them over.
 pub struct GsPlacer {
     model: RobotModel,
+    bracket: Bracket,
     cfg: GsConfig,
     scale: f64,
     every: u64,
@@ -81,17 +91,21 @@ impl GsThread {
 }
 
 /// Starts the map thread; `publish` gets each tracked camera pose (in `odom`).
+#[allow(clippy::too_many_arguments)]
 pub fn start(
     model: &RobotModel,
-    cfg_path: Option<&std::path::Path>,
+    bracket: Bracket,
+    cfg: Option<&ConfigText>,
     scale: f64,
     every: u32,
+    holdout_every: u32,
     map_out: Option<PathBuf>,
     blocking: bool,
     publish: impl FnMut(Stamp, gm::PoseStamped) + Send + 'static,
 ) -> Result<(GsPlacer, GsThread)> {
-    let cfg = match cfg_path {
-        Some(p) => GsConfig::load(p).with_context(|| format!("Gaussian map config {}", p.display()))?,
+    let cfg = match cfg {
+        // slam::gs's errors name the file and the key.
+        Some(c) => GsConfig::from_toml_str(&c.text, &c.path())?,
         None => GsConfig::default(),
     };
     let (tx, rx) = bounded::<Job>(1);
@@ -99,10 +113,11 @@ pub fn start(
     let thread_cfg = cfg.clone();
     let handle = std::thread::Builder::new()
         .name("gaussian-map".into())
-        .spawn(move || map_thread(thread_cfg, rx, map_out, publish))
+        .spawn(move || map_thread(thread_cfg, rx, map_out, holdout_every as usize, publish))
         .context("starting the Gaussian map thread")?;
     let placer = GsPlacer {
         model: model.clone(),
+        bracket,
         cfg,
         scale,
         every: every.max(1) as u64,
@@ -144,7 +159,7 @@ impl GsPlacer {
                 self.unplaced += 1;
                 continue;
             };
-            let t_oc = t_ob * self.model.t_base_camera(shot.head_pan, shot.head_tilt);
+            let t_oc = t_ob * self.model.t_base_head(shot.head_pan, shot.head_tilt) * self.bracket.get();
             let camera = PinholeCamera::from_intrinsics(&shot.intrinsics, self.scale);
             let points = map_points_near(&Point3::from(t_oc.translation.vector), self.cfg.depth_radius_m);
             let depth = project_depth(&points, &t_oc.inverse(), &camera, self.cfg.depth_splat_px);
@@ -189,10 +204,11 @@ fn map_thread(
     cfg: GsConfig,
     rx: Receiver<Job>,
     map_out: Option<PathBuf>,
+    holdout_every: usize,
     mut publish: impl FnMut(Stamp, gm::PoseStamped),
 ) -> Result<GsSummary> {
-    // No held-out frames in a live run: every image is mapped.
-    let opts = PipelineOptions { holdout_every: 0, ..PipelineOptions::default() };
+    // A live run maps every image unless asked to hold some out for scoring.
+    let opts = PipelineOptions { holdout_every, ..PipelineOptions::default() };
     let mut slam: Option<GsSlam> = None;
     let (mut track_ms, mut map_ms, mut corr_m, mut corr_deg) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut frames = 0u64;
@@ -210,17 +226,24 @@ fn map_thread(
         let stamp = Stamp(rep.stamp_ns);
         publish(stamp, gm::PoseStamped { header: header(stamp, "odom"), pose: pose_to_ros(&rep.t_world_camera) });
     }
-    // The map that is written gets the same final refinement over its keyframes as `humanoid slam map`'s.
+    // The map that is written or scored gets the same final refinement over its keyframes as `humanoid slam map`'s.
     let mut ms_final_refine = 0.0;
-    let map = match (&map_out, slam.as_mut()) {
+    if let Some(s) = slam.as_mut()
+        && (map_out.is_some() || holdout_every > 0)
+    {
+        ms_final_refine = s.finish();
+    }
+    let map = match (&map_out, slam.as_ref()) {
         (Some(path), Some(s)) => {
-            ms_final_refine = s.finish();
             slam::gs::ply::write_ply(&s.mapper.gaussians, path)
                 .with_context(|| format!("writing the Gaussian map {}", path.display()))?;
             Some(path.display().to_string())
         }
         _ => None,
     };
+    let evals = slam.as_ref().map(|s| s.evaluate_heldout()).unwrap_or_default();
+    let psnr: Vec<f64> = evals.iter().map(|e| e.psnr_db).collect();
+    let ssim: Vec<f64> = evals.iter().filter_map(|e| e.ssim).collect();
     let gaussians = slam.as_ref().map_or(0, |s| s.mapper.gaussians.len());
     Ok(GsSummary {
         frames,
@@ -233,5 +256,9 @@ fn map_thread(
         correction_deg_mean: mean(&corr_deg),
         ms_final_refine,
         map,
+        heldout: evals.len(),
+        heldout_frames: evals.iter().map(|e| (e.stamp_ns as f64 * 1e-9, e.psnr_db)).collect(),
+        heldout_psnr_db: (!psnr.is_empty()).then(|| mean(&psnr)),
+        heldout_ssim: (!ssim.is_empty()).then(|| mean(&ssim)),
     })
 }

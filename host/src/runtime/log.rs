@@ -4,7 +4,7 @@
 //! `<name>.part` in small zstd chunks, each written out when it closes and at least every `log.flush_interval_s`,
 //! so a process killed at any moment leaves a file readable up to its last closed chunk; a run that ends normally
 //! writes the summary and renames the file to its name. The config and calibration in use go in as attachments and
-//! metadata at the start.
+//! metadata at the start. Every topic of [`msgs::topics`] is declared, with its registry type and QoS.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -14,35 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use crossbeam_channel::{Receiver, Sender, bounded};
-use msgs::ros::{geometry_msgs, nav_msgs, rosgraph_msgs, sensor_msgs, std_msgs, tf2_msgs};
-use msgs::{McapWriter, Qos, RosMessage, Stamp};
-
-/// Every topic of a run's log: (name, type, qos).
-pub fn topics() -> Vec<(&'static str, &'static str, String, Qos)> {
-    fn t<M: RosMessage>(name: &'static str, qos: Qos) -> (&'static str, &'static str, String, Qos) {
-        (name, M::NAME, M::schema_text(), qos)
-    }
-    vec![
-        t::<sensor_msgs::JointState>("/joint_states", Qos::Reliable),
-        t::<sensor_msgs::JointState>("/joint_targets", Qos::Reliable),
-        t::<sensor_msgs::Imu>("/imu/data", Qos::SensorData),
-        t::<sensor_msgs::PointCloud2>("/livox/lidar", Qos::SensorData),
-        t::<sensor_msgs::PointCloud2>("/lidar/points", Qos::SensorData),
-        t::<nav_msgs::Odometry>("/odom", Qos::Reliable),
-        t::<tf2_msgs::TFMessage>("/tf", Qos::Reliable),
-        t::<tf2_msgs::TFMessage>("/tf_static", Qos::Latched),
-        t::<geometry_msgs::PointStamped>("/gait/zmp", Qos::Reliable),
-        t::<geometry_msgs::PointStamped>("/gait/com", Qos::Reliable),
-        t::<geometry_msgs::Twist>("/cmd_walk", Qos::Reliable),
-        t::<std_msgs::String>("/servo/status", Qos::Reliable),
-        t::<std_msgs::String>("/runtime/timing", Qos::Reliable),
-        t::<std_msgs::String>("/runtime/events", Qos::Reliable),
-        t::<rosgraph_msgs::Clock>("/clock", Qos::Reliable),
-        t::<sensor_msgs::Image>("/camera/image_raw", Qos::SensorData),
-        t::<sensor_msgs::CameraInfo>("/camera/camera_info", Qos::SensorData),
-        t::<geometry_msgs::PoseStamped>("/gs/camera_pose", Qos::Reliable),
-    ]
-}
+use msgs::{McapWriter, RosMessage, Stamp, TopicDef, topics};
 
 enum Item {
     Msg { topic: &'static str, stamp: Stamp, payload: Vec<u8> },
@@ -64,7 +36,9 @@ impl LogSender {
         LogSender { tx: None, blocking: false, dropped: Default::default() }
     }
 
-    pub fn write<M: RosMessage>(&self, topic: &'static str, stamp: Stamp, msg: &M) {
+    /// Queues `msg` on the registry's `topic` (the type is checked at compile time).
+    pub fn write<M: RosMessage>(&self, topic: TopicDef<M>, stamp: Stamp, msg: &M) {
+        let topic = topic.name;
         let Some(tx) = &self.tx else { return };
         match msg.to_cdr() {
             Ok(payload) => {
@@ -108,10 +82,10 @@ impl Logger {
         let file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
         let mut w = McapWriter::streaming(file, chunk_bytes)?;
         w.set_path(&part);
+        // Every topic of the registry, declared up front (a reader sees the channels from the first chunk on).
         let mut ids = HashMap::new();
-        for (name, _, _, qos) in topics() {
-            let id = add_topic(&mut w, name, qos)?;
-            ids.insert(name, id);
+        for spec in topics::ALL {
+            ids.insert(spec.name, w.add_spec(spec)?);
         }
         for (name, media, data) in &attachments {
             w.write_attachment(name, media, Stamp::ZERO, data)?;
@@ -151,25 +125,6 @@ pub fn part_path(path: &Path) -> PathBuf {
     let mut s = path.as_os_str().to_owned();
     s.push(".part");
     PathBuf::from(s)
-}
-
-fn add_topic(w: &mut McapWriter<File>, name: &'static str, qos: Qos) -> Result<u16> {
-    use msgs::ros::*;
-    let id = match name {
-        "/joint_states" | "/joint_targets" => w.add_topic::<sensor_msgs::JointState>(name, qos)?.channel_id(),
-        "/imu/data" => w.add_topic::<sensor_msgs::Imu>(name, qos)?.channel_id(),
-        "/livox/lidar" | "/lidar/points" => w.add_topic::<sensor_msgs::PointCloud2>(name, qos)?.channel_id(),
-        "/odom" => w.add_topic::<nav_msgs::Odometry>(name, qos)?.channel_id(),
-        "/tf" | "/tf_static" => w.add_topic::<tf2_msgs::TFMessage>(name, qos)?.channel_id(),
-        "/gait/zmp" | "/gait/com" => w.add_topic::<geometry_msgs::PointStamped>(name, qos)?.channel_id(),
-        "/cmd_walk" => w.add_topic::<geometry_msgs::Twist>(name, qos)?.channel_id(),
-        "/clock" => w.add_topic::<rosgraph_msgs::Clock>(name, qos)?.channel_id(),
-        "/camera/image_raw" => w.add_topic::<sensor_msgs::Image>(name, qos)?.channel_id(),
-        "/camera/camera_info" => w.add_topic::<sensor_msgs::CameraInfo>(name, qos)?.channel_id(),
-        "/gs/camera_pose" => w.add_topic::<geometry_msgs::PoseStamped>(name, qos)?.channel_id(),
-        _ => w.add_topic::<std_msgs::String>(name, qos)?.channel_id(),
-    };
-    Ok(id)
 }
 
 fn run(

@@ -2,12 +2,12 @@
 //! frame out. The same [`Odometry`] runs in the live runtime and in `humanoid replay`, so a replay that feeds the
 //! logged inputs in the logged order reproduces the logged poses exactly.
 
-use std::path::Path;
-
 use anyhow::{Context, Result};
 use msgs::{ImuSample, LidarFrame, Stamp};
 use nalgebra::{Isometry3, Matrix6, Vector3};
 use slam::lio::{Extrinsics, Lio, LioConfig, LioError};
+
+use crate::configs::ConfigText;
 
 /// One pose of the odometry.
 #[derive(Debug, Clone, PartialEq)]
@@ -30,9 +30,10 @@ pub struct Odometry {
 }
 
 impl Odometry {
-    pub fn new(cfg_path: Option<&Path>, t_base_imu: Isometry3<f64>, t_base_lidar: Isometry3<f64>) -> Result<Odometry> {
-        let cfg = match cfg_path {
-            Some(p) => LioConfig::load(p).with_context(|| format!("odometry config {}", p.display()))?,
+    /// The odometry with the parameters of `cfg` (a config file's text), or `slam::lio`'s defaults.
+    pub fn new(cfg: Option<&ConfigText>, t_base_imu: Isometry3<f64>, t_base_lidar: Isometry3<f64>) -> Result<Odometry> {
+        let cfg = match cfg {
+            Some(c) => LioConfig::from_toml_str(&c.text).with_context(|| format!("odometry config {}", c.name()))?,
             None => LioConfig::default(),
         };
         Self::with_config(cfg, t_base_imu, t_base_lidar)

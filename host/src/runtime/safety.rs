@@ -26,8 +26,8 @@ pub enum Trip {
     Bus { detail: String },
     /// The gait could not go on (IK out of reach).
     Gait { detail: String },
-    /// The (simulated) robot fell.
-    Fell,
+    /// The robot fell (seen by its IMU and measured legs, see `runtime::fall`).
+    Fell { detail: String },
 }
 
 impl std::fmt::Display for Trip {
@@ -40,7 +40,7 @@ impl std::fmt::Display for Trip {
             }
             Trip::Bus { detail } => write!(f, "bus: {detail}"),
             Trip::Gait { detail } => write!(f, "gait: {detail}"),
-            Trip::Fell => write!(f, "the robot fell"),
+            Trip::Fell { detail } => write!(f, "the robot fell: {detail}"),
         }
     }
 }

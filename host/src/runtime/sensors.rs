@@ -138,20 +138,22 @@ pub struct SensorSim {
     /// The IMU comes with the poses (physics) instead of from the pose history.
     external_imu: bool,
     ext: VecDeque<ImuSample>,
+    /// Injected faults: camera bracket bends, IMU impacts (`--fault`).
+    faults: Vec<super::faults::FaultAt>,
 }
 
 impl SensorSim {
+    /// The sensors of `cfg` in `world`, mounted on `model` (the simulated robot as built: its camera bracket is the
+    /// true one, whatever calibration the runtime believes).
     pub fn new(
-        sensors: &std::path::Path,
-        world: &std::path::Path,
+        cfg: SensorsConfig,
+        world: World,
         model: &RobotModel,
         seed: u64,
         lidar: bool,
         camera: bool,
         dt: f64,
     ) -> Result<SensorSim> {
-        let cfg = SensorsConfig::load(sensors).with_context(|| format!("sensors {}", sensors.display()))?;
-        let world = World::load(world).with_context(|| format!("world {}", world.display()))?;
         let scene = Scene::new(&world);
         let imu = Imu::new(&cfg.imu, seed);
         let imu_sigma = imu.sample_sigma();
@@ -176,7 +178,14 @@ impl SensorSim {
             lag: 2.0 * dt,
             external_imu: false,
             ext: VecDeque::new(),
+            faults: Vec::new(),
         })
+    }
+
+    /// Faults to play: a bend of the camera bracket turns the true camera from its time on; an IMU impact adds a
+    /// spike to the simulated IMU (an external IMU gets it from its own plant).
+    pub fn set_faults(&mut self, faults: Vec<super::faults::FaultAt>) {
+        self.faults = faults;
     }
 
     /// Takes the IMU samples from the poses ([`PoseSample::imu`]) instead of simulating them.
@@ -219,7 +228,8 @@ impl SensorSim {
         let t = ns as f64 * 1e-9;
         let q = self.motion.joints(t);
         let (pan, tilt) = (q[Joint::HeadPan], q[Joint::HeadTilt]);
-        let t_wc = self.motion.t_world_base(t) * self.model.t_base_camera(pan, tilt);
+        let bracket = super::faults::bent_bracket(&self.model.t_head_camera(), &self.faults, t);
+        let t_wc = self.motion.t_world_base(t) * self.model.t_base_head(pan, tilt) * bracket;
         let f = camera.render(&self.scene, &self.world, &t_wc, k, self.seed, false);
         let (w, h) = (self.cfg.camera.width, self.cfg.camera.height);
         let stamp = self.motion.start.add_nanos(ns);
@@ -284,7 +294,8 @@ impl SensorFeed for SensorSim {
             }
             match kind {
                 0 => {
-                    let (gyro, accel) = self.imu.sample(&self.motion, &self.t_base_imu, next as f64 * 1e-9);
+                    let (gyro, mut accel) = self.imu.sample(&self.motion, &self.t_base_imu, next as f64 * 1e-9);
+                    accel += super::faults::impact_accel(&self.faults, next as f64 * 1e-9);
                     let sample = ImuSample {
                         stamp: start.add_nanos(next).add_secs(self.cfg.imu.time_offset_s),
                         frame_id: frames::IMU.into(),
