@@ -195,6 +195,11 @@ impl GaitConfig {
         GaitConfig::parse(s, Path::new("<toml>"))
     }
 
+    /// [`GaitConfig::from_toml_str`] whose errors name `source` (the file or built-in config the text came from).
+    pub fn from_toml_named(s: &str, source: &Path) -> Result<GaitConfig, GaitError> {
+        GaitConfig::parse(s, source)
+    }
+
     fn parse(s: &str, source: &Path) -> Result<GaitConfig, GaitError> {
         let c: GaitConfig = from_toml(s).map_err(|message| GaitError::Parse { path: source.into(), message })?;
         c.validate()?;

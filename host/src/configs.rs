@@ -155,13 +155,21 @@ pub fn user_dir() -> Option<PathBuf> {
 /// The robot model: `--robot`/`--config` when given, else the shipped `robot.toml`.
 pub fn robot(flag: Option<&Path>) -> Result<kinematics::RobotModel> {
     let c = flag_or_shipped(flag, "robot.toml")?;
-    kinematics::RobotModel::from_toml_str(&c.text).with_context(|| format!("loading the robot model {}", c.name()))
+    Ok(kinematics::RobotModel::from_toml_named(&c.text, &c.path())?)
+}
+
+/// A gait config's text parsed and range-checked; every error names the file (a parse error names it itself).
+pub fn gait(c: &ConfigText) -> Result<gait::GaitConfig> {
+    gait::GaitConfig::from_toml_named(&c.text, &c.path()).map_err(|e| match e {
+        gait::GaitError::Parse { .. } => anyhow::Error::new(e),
+        other => anyhow::Error::new(other).context(c.name()),
+    })
 }
 
 /// Odometry parameters: the flag's file, else the shipped `lio.toml`.
 pub fn lio(flag: Option<&Path>) -> Result<slam::lio::LioConfig> {
     let c = flag_or_shipped(flag, "lio.toml")?;
-    slam::lio::LioConfig::from_toml_str(&c.text).with_context(|| format!("loading {}", c.name()))
+    Ok(slam::lio::LioConfig::from_toml_named(&c.text, &c.path())?)
 }
 
 /// Gaussian-map parameters: the flag's file, else the shipped `gs.toml`.

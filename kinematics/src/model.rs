@@ -207,6 +207,11 @@ impl RobotModel {
         config::parse(s, Path::new("<toml>"))
     }
 
+    /// [`RobotModel::from_toml_str`] whose errors name `source` (the file or built-in config the text came from).
+    pub fn from_toml_named(s: &str, source: &Path) -> Result<RobotModel, ModelError> {
+        config::parse(s, source)
+    }
+
     pub(crate) fn assemble(
         name: String,
         steps_per_turn: u32,

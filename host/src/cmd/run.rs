@@ -103,10 +103,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let script = args.cmd.iter().map(|c| parse_cmd(c)).collect::<Result<Vec<_>>>()?;
     let faults = args.fault.iter().map(|f| FaultAt::parse(f)).collect::<Result<Vec<_>>>()?;
     let robot = cfg.open(&cfg.files.robot)?;
-    let model =
-        kinematics::RobotModel::from_toml_str(&robot.text).with_context(|| format!("robot {}", robot.name()))?;
+    let model = kinematics::RobotModel::from_toml_named(&robot.text, &robot.path())?;
     let gait = cfg.open(&cfg.files.gait)?;
-    let gait_cfg = gait::GaitConfig::from_toml_str(&gait.text).with_context(|| format!("gait {}", gait.name()))?;
+    let gait_cfg = configs::gait(&gait)?;
     let source = if args.physics {
         BusSource::Physics {
             config: configs::flag_or_shipped(args.physics_config.as_deref(), "physics.toml")?,

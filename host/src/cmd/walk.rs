@@ -233,7 +233,7 @@ struct PhysicsSummary {
 
 fn gait_config(a: &WalkArgs) -> Result<GaitConfig> {
     let file = configs::flag_or_shipped(a.config.as_deref(), "gait.toml")?;
-    let mut c = GaitConfig::from_toml_str(&file.text).with_context(|| file.name())?;
+    let mut c = configs::gait(&file)?;
     let w = &mut c.walk;
     if let Some(v) = a.steps {
         w.steps = v;
@@ -432,7 +432,7 @@ fn balance_config(args: &WalkArgs, cfg: &GaitConfig) -> Result<Option<gait::Bala
 pub fn run(args: &WalkArgs) -> Result<()> {
     // Everything is checked before the bus opens: a refused walk never moves a servo.
     let robot = configs::flag_or_shipped(args.robot.as_deref(), "robot.toml")?;
-    let model = RobotModel::from_toml_str(&robot.text).with_context(|| format!("robot {}", robot.name()))?;
+    let model = RobotModel::from_toml_named(&robot.text, &robot.path())?;
     let cfg = gait_config(args)?;
     if !(args.crouch_time.is_finite() && (0.5..=30.0).contains(&args.crouch_time)) {
         bail!("--crouch-time {} is outside 0.5..=30 s", args.crouch_time);

@@ -33,7 +33,7 @@ impl Odometry {
     /// The odometry with the parameters of `cfg` (a config file's text), or `slam::lio`'s defaults.
     pub fn new(cfg: Option<&ConfigText>, t_base_imu: Isometry3<f64>, t_base_lidar: Isometry3<f64>) -> Result<Odometry> {
         let cfg = match cfg {
-            Some(c) => LioConfig::from_toml_str(&c.text).with_context(|| format!("odometry config {}", c.name()))?,
+            Some(c) => LioConfig::from_toml_named(&c.text, &c.path())?,
             None => LioConfig::default(),
         };
         Self::with_config(cfg, t_base_imu, t_base_lidar)

@@ -120,6 +120,14 @@ impl LioConfig {
         })
     }
 
+    /// [`LioConfig::from_toml_str`] whose errors name `source` (the file or built-in config the text came from).
+    pub fn from_toml_named(text: &str, source: &Path) -> Result<LioConfig, LioError> {
+        Self::from_toml_str(text).map_err(|e| match e {
+            LioError::Config { reason, .. } => LioError::Config { path: source.display().to_string(), reason },
+            other => other,
+        })
+    }
+
     /// Parses and validates TOML text.
     pub fn from_toml_str(text: &str) -> Result<LioConfig, LioError> {
         let cfg: LioConfig =
