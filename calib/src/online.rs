@@ -82,13 +82,11 @@ pub struct FrameReport {
     pub reverted: Option<Isometry3<f64>>,
 }
 
-/// A new LiDAR edge set on probation: its residuals on the frames it has seen beside the current set, and the
-/// current set's residuals on the same frames over its baseline then.
+/// A new LiDAR edge set on probation: its residuals on the frames it has seen beside the current set.
 struct NextEdges {
     edges: Vec<EdgePoint>,
     occluders: Vec<Point3<f32>>,
     residuals: Vec<f64>,
-    ratios: Vec<f64>,
 }
 
 /// From a trigger until the residual is back where it was before the change.
@@ -200,7 +198,6 @@ impl OnlineCalibrator {
                 edges: features.edges.clone(),
                 occluders: features.occluders.clone(),
                 residuals: Vec::new(),
-                ratios: Vec::new(),
             });
         }
     }
@@ -324,24 +321,19 @@ impl OnlineCalibrator {
                 self.recovery = None;
             }
         }
-        if let (Some(n), Some(b)) = (self.next_edges.as_mut(), self.baseline) {
-            n.ratios.push(res / b);
-        }
         // Hand over to a new edge set once it has been measured on a few frames that are not high (never in
-        // recovery). The new baseline keeps the state of alignment: the new set's level divided by how far above its
-        // baseline the current set was on the same frames.
+        // recovery, never across a trigger: a re-estimation drops the set on probation). Its level on those frames
+        // becomes the baseline: fresh edges carry less odometry drift than the current set, and a different set of
+        // edges has its own level (neither says anything about the bracket; a bend shows as a jump on the frames).
         if self.above == 0
             && self.recovery.is_none()
             && self.next_edges.as_ref().is_some_and(|n| n.residuals.len() >= HANDOVER_FRAMES)
             && let Some(n) = self.next_edges.take()
         {
-            let median = |v: &[f64]| {
-                let mut v = v.to_vec();
-                v.sort_by(f64::total_cmp);
-                v[v.len() / 2]
-            };
-            let ratio = median(&n.ratios).max(1.0);
-            let b = median(&n.residuals) / ratio;
+            let mut r = n.residuals.clone();
+            r.sort_by(f64::total_cmp);
+            let level = r[r.len() / 2];
+            let b = level;
             self.lidar_edges = n.edges;
             self.occluders = n.occluders;
             self.baseline = Some(b);
@@ -382,13 +374,24 @@ impl OnlineCalibrator {
                     good: 0,
                 });
                 if recovering.updates >= self.cfg.max_updates {
-                    // The updates did not bring it back: keep the bracket from before the change, say so.
+                    // The updates did not bring it back: keep the bracket from before the change, say so. When
+                    // none was applied (every estimate too uncertain) there is nothing to restore: the bracket is
+                    // kept and the change stays unresolved.
                     let before = recovering.t_camera_head_before;
-                    tracing::warn!(
-                        stamp = stamp.0,
-                        updates = recovering.updates,
-                        "recalibration did not converge: the bracket before the change is restored"
-                    );
+                    let changed = before != self.t_camera_head;
+                    if changed {
+                        tracing::warn!(
+                            stamp = stamp.0,
+                            updates = recovering.updates,
+                            "recalibration did not converge: the bracket before the change is restored"
+                        );
+                    } else {
+                        tracing::info!(
+                            stamp = stamp.0,
+                            estimates = recovering.updates,
+                            "the edge residual rose but no estimate could decide: the bracket is kept"
+                        );
+                    }
                     self.t_camera_head = before;
                     self.recovery = None;
                     self.impact = None;
@@ -397,7 +400,7 @@ impl OnlineCalibrator {
                     // Wait for better data (the robot standing still, an impact) before trying again.
                     self.gave_up_until = Some(stamp.add_secs(10.0));
                     self.unresolved = true;
-                    reverted = Some(before.inverse());
+                    reverted = changed.then(|| before.inverse());
                 } else {
                     let ev = self.reestimate(stamp, trig, &frames);
                     // The frames a hand-over was measured on may straddle the change: start it again later.
@@ -600,6 +603,10 @@ impl OnlineCalibrator {
             Translation3::from(p),
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(cayley(&w))),
         );
+        // An estimate less certain than max_sigma_deg is not applied. (Tried: accepting up to 0.2° when the change
+        // is over 5σ and brings the window's residual back to its level before the change. On a bend at 6.5 s of
+        // the test walk that accepted a wrong 1° turn, a false minimum on the corner's repeated texture, which only
+        // the standing refinement undid 11 s later: the frames' residual cannot tell such a minimum from the truth.)
         let rejected = (sigma_rot_deg.is_nan() || sigma_rot_deg > self.cfg.max_sigma_deg).then(|| {
             format!("its own uncertainty σ {sigma_rot_deg:.3}° is over max_sigma_deg = {}°", self.cfg.max_sigma_deg)
         });
@@ -646,6 +653,12 @@ impl OnlineCalibrator {
     /// data (a robot standing still) is due.
     pub fn is_unresolved(&self) -> bool {
         self.unresolved
+    }
+
+    /// The bracket is in question now: the last frame's residual was high, an impact awaits its update, or a change
+    /// is still being corrected. (A map should not fuse images placed by it until this clears.)
+    pub fn is_in_question(&self) -> bool {
+        self.above > 0 || self.impact.is_some() || self.recovery.is_some()
     }
 
     /// Re-estimations since a change have not yet brought the residual back to its level before it.
