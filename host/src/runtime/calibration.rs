@@ -4,27 +4,41 @@
 //! temporary file and a rename, the old file kept beside it (`calibration.toml.<unix time>.bak`).
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, RwLock};
 
 use anyhow::{Context, Result, bail};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
-/// `T_head_camera` shared between threads (cheap to clone; readers never wait long: a write is one copy).
+/// `T_head_camera` shared between threads (cheap to clone; readers never wait long: a write is one copy), and
+/// whether online recalibration has it in question right now (the edge residual is up, an impact awaits its update,
+/// a change is being corrected): the Gaussian map fuses no image placed by a bracket in question.
 #[derive(Debug, Clone)]
-pub struct Bracket(Arc<RwLock<Isometry3<f64>>>);
+pub struct Bracket {
+    t: Arc<RwLock<Isometry3<f64>>>,
+    in_question: Arc<AtomicBool>,
+}
 
 impl Bracket {
     pub fn new(t_head_camera: Isometry3<f64>) -> Bracket {
-        Bracket(Arc::new(RwLock::new(t_head_camera)))
+        Bracket { t: Arc::new(RwLock::new(t_head_camera)), in_question: Arc::new(AtomicBool::new(false)) }
     }
 
     pub fn get(&self) -> Isometry3<f64> {
-        *self.0.read().unwrap_or_else(|e| e.into_inner())
+        *self.t.read().unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn set(&self, t: Isometry3<f64>) {
-        *self.0.write().unwrap_or_else(|e| e.into_inner()) = t;
+        *self.t.write().unwrap_or_else(|e| e.into_inner()) = t;
+    }
+
+    pub fn in_question(&self) -> bool {
+        self.in_question.load(Ordering::Acquire)
+    }
+
+    pub fn set_in_question(&self, q: bool) {
+        self.in_question.store(q, Ordering::Release);
     }
 }
 

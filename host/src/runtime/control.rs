@@ -324,15 +324,24 @@ impl Runtime {
     /// the walking crouch. With the robot's IMU, refuses to start while it is not upright.
     pub fn start(&mut self, plant: &mut dyn Plant) -> Result<()> {
         self.t0 = plant.clock().now();
-        // Nothing moves yet, so a lost reply may be asked again (a few times) before the run is refused.
+        // Nothing moves yet, so a servo whose reply was lost (a busy machine, a late simulator) is asked again, for
+        // up to START_READ_TRIES reads 20 ms apart, before the run is refused; each servo's first answer counts.
+        const START_READ_TRIES: usize = 10;
         let bus = plant.bus();
         let mut first =
             bus.sync_read_state(&self.ids, StateFields::Full).context("reading the servos before moving")?;
-        for _ in 0..3 {
+        for _ in 1..START_READ_TRIES {
             if first.iter().all(|(_, r)| r.is_ok()) {
                 break;
             }
-            first = bus.sync_read_state(&self.ids, StateFields::Full).context("reading the servos before moving")?;
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            let again =
+                bus.sync_read_state(&self.ids, StateFields::Full).context("reading the servos before moving")?;
+            for (old, new) in first.iter_mut().zip(again) {
+                if old.1.is_err() {
+                    *old = new;
+                }
+            }
         }
         for (j, (id, r)) in Joint::ALL.iter().zip(first) {
             let s = r.with_context(|| format!("before moving, every servo must answer: servo {id} ({})", j.name()))?;

@@ -35,6 +35,9 @@ pub struct GsSummary {
     /// Images the map thread was too busy for (robot only), or that came before the odometry's first pose.
     pub dropped: u64,
     pub unplaced: u64,
+    /// Images that waited because online recalibration had the camera bracket in question when they came (a bend
+    /// being found and corrected), then placed by the settled bracket.
+    pub held_calibration: u64,
     pub gaussians: usize,
     pub ms_tracking_mean: f64,
     pub ms_mapping_mean: f64,
@@ -71,13 +74,20 @@ pub struct GsPlacer {
     tx: Sender<Job>,
     blocking: bool,
     dropped: Arc<AtomicU64>,
+    held: Arc<AtomicU64>,
+    /// Images placed by the odometry, waiting for the bracket to be settled (at most MAX_WAITING).
+    waiting: VecDeque<(Arc<CameraShot>, Isometry3<f64>)>,
     unplaced: u64,
 }
+
+/// Images that wait for a bracket in question, at most (the oldest beyond it are not mapped; counted unplaced).
+const MAX_WAITING: usize = 64;
 
 /// The map thread's handle.
 pub struct GsThread {
     handle: JoinHandle<Result<GsSummary>>,
     dropped: Arc<AtomicU64>,
+    held: Arc<AtomicU64>,
 }
 
 impl GsThread {
@@ -85,6 +95,7 @@ impl GsThread {
     pub fn finish(self, unplaced: u64) -> Result<GsSummary> {
         let mut s = self.handle.join().map_err(|_| anyhow::anyhow!("the Gaussian map thread panicked"))??;
         s.dropped = self.dropped.load(Ordering::Relaxed);
+        s.held_calibration = self.held.load(Ordering::Relaxed);
         s.unplaced = unplaced;
         Ok(s)
     }
@@ -110,6 +121,7 @@ pub fn start(
     };
     let (tx, rx) = bounded::<Job>(1);
     let dropped = Arc::new(AtomicU64::new(0));
+    let held = Arc::new(AtomicU64::new(0));
     let thread_cfg = cfg.clone();
     let handle = std::thread::Builder::new()
         .name("gaussian-map".into())
@@ -127,9 +139,11 @@ pub fn start(
         tx,
         blocking,
         dropped: dropped.clone(),
+        held: held.clone(),
+        waiting: VecDeque::new(),
         unplaced: 0,
     };
-    Ok((placer, GsThread { handle, dropped }))
+    Ok((placer, GsThread { handle, dropped, held }))
 }
 
 impl GsPlacer {
@@ -142,6 +156,9 @@ impl GsPlacer {
     }
 
     /// A new odometry pose: every image up to it can now be placed. `map_points_near` is the odometry's local map.
+    /// While online recalibration has the bracket in question, images wait (with their odometry pose) and are
+    /// placed, in order, by the bracket in use once it is settled: the images between a bend and its correction are
+    /// placed by the corrected bracket, not smeared into the map by the wrong one.
     pub fn on_pose(
         &mut self,
         stamp: Stamp,
@@ -159,26 +176,23 @@ impl GsPlacer {
                 self.unplaced += 1;
                 continue;
             };
-            let t_oc = t_ob * self.model.t_base_head(shot.head_pan, shot.head_tilt) * self.bracket.get();
-            let camera = PinholeCamera::from_intrinsics(&shot.intrinsics, self.scale);
-            let points = map_points_near(&Point3::from(t_oc.translation.vector), self.cfg.depth_radius_m);
-            let depth = project_depth(&points, &t_oc.inverse(), &camera, self.cfg.depth_splat_px);
-            let rgb = match rectify_rgb(&shot.image, &shot.intrinsics, &camera) {
-                Ok(rgb) => rgb,
-                Err(e) => {
-                    tracing::warn!("camera image at {}: {e}", shot.image.stamp);
+            if self.bracket.in_question() {
+                self.held.fetch_add(1, Ordering::Relaxed);
+                self.waiting.push_back((shot, t_ob));
+                if self.waiting.len() > MAX_WAITING {
+                    self.waiting.pop_front();
                     self.unplaced += 1;
-                    continue;
                 }
-            };
-            let job = Job {
-                frame: Frame { stamp_ns: shot.image.stamp.nanos(), rgb, depth, camera },
-                prior_t_odom_camera: t_oc,
-            };
-            if self.blocking {
-                let _ = self.tx.send(job);
-            } else if let Err(TrySendError::Full(_)) = self.tx.try_send(job) {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            while let Some((w, t)) = self.waiting.pop_front() {
+                self.place(&w, &t, &map_points_near);
+            }
+            self.place(&shot, &t_ob, &map_points_near);
+        }
+        if !self.bracket.in_question() {
+            while let Some((w, t)) = self.waiting.pop_front() {
+                self.place(&w, &t, &map_points_near);
             }
         }
         // Poses older than any image still to come are not needed (images arrive in stamp order).
@@ -191,8 +205,37 @@ impl GsPlacer {
         }
     }
 
+    /// Places one image by the bracket in use and hands it to the map thread.
+    fn place(
+        &mut self,
+        shot: &CameraShot,
+        t_ob: &Isometry3<f64>,
+        map_points_near: &impl Fn(&Point3<f64>, f64) -> Vec<Point3<f32>>,
+    ) {
+        let t_oc = t_ob * self.model.t_base_head(shot.head_pan, shot.head_tilt) * self.bracket.get();
+        let camera = PinholeCamera::from_intrinsics(&shot.intrinsics, self.scale);
+        let points = map_points_near(&Point3::from(t_oc.translation.vector), self.cfg.depth_radius_m);
+        let depth = project_depth(&points, &t_oc.inverse(), &camera, self.cfg.depth_splat_px);
+        let rgb = match rectify_rgb(&shot.image, &shot.intrinsics, &camera) {
+            Ok(rgb) => rgb,
+            Err(e) => {
+                tracing::warn!("camera image at {}: {e}", shot.image.stamp);
+                self.unplaced += 1;
+                return;
+            }
+        };
+        let job =
+            Job { frame: Frame { stamp_ns: shot.image.stamp.nanos(), rgb, depth, camera }, prior_t_odom_camera: t_oc };
+        if self.blocking {
+            let _ = self.tx.send(job);
+        } else if let Err(TrySendError::Full(_)) = self.tx.try_send(job) {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Images never mapped for want of a pose or a settled bracket (those still waiting at the end count too).
     pub fn unplaced(&self) -> u64 {
-        self.unplaced
+        self.unplaced + self.waiting.len() as u64
     }
 }
 
@@ -249,6 +292,7 @@ fn map_thread(
         frames,
         dropped: 0,
         unplaced: 0,
+        held_calibration: 0,
         gaussians,
         ms_tracking_mean: mean(&track_ms),
         ms_mapping_mean: mean(&map_ms),

@@ -53,6 +53,9 @@ pub struct RecalSummary {
     pub rejected: usize,
     /// Changes the updates could not correct: the bracket from before them was restored.
     pub reverts: u64,
+    /// Monitored frames with the bracket in question (high residual, an impact or a change being corrected); with
+    /// `apply = "auto"` the Gaussian map fuses no image while it is.
+    pub frames_in_question: u64,
     pub residual_px_median: Option<f64>,
     pub updates_detail: Vec<UpdateSummary>,
     /// The bracket at the start and at the end (`x y z qx qy qz qw`), and the rotation between them [deg].
@@ -304,6 +307,8 @@ fn serve(
     let mut last_residual = f64::NAN;
     let mut pending_impact: Option<Stamp> = None;
     let mut refine_due = false;
+    // A refinement that could not decide is tried again only on a fresh window of images.
+    let mut last_refine: Option<Stamp> = None;
     // The edges of `edge_frames` frames (10 Hz) and the calibrator's window of images, all standing.
     let refine_still_s = edge_frames as f64 / 10.0 + cfg.online.window_s;
     for job in rx.iter() {
@@ -382,8 +387,10 @@ fn serve(
                             // So is a change the walking updates could not correct, or one still being corrected.
                             if (refine_due || c.is_unresolved() || c.is_recovering())
                                 && still_s >= refine_still_s
+                                && last_refine.is_none_or(|l| stamp.secs_since(l) >= cfg.online.window_s)
                                 && let Some(u) = c.refine(stamp)
                             {
+                                last_refine = Some(stamp);
                                 refine_due = false;
                                 on_update(&mut s, &out, &bracket, apply, &u, t_s, r.residual_px);
                             }
@@ -406,6 +413,14 @@ fn serve(
                                 emit(&out, stamp, serde_json::json!({"kind": "reverted", "after": iso_text(&before)}));
                             }
                             last_residual = r.residual_px;
+                            // The map waits while the bracket is in question (auto: log-only changes nothing).
+                            let q = c.is_in_question();
+                            if q {
+                                s.frames_in_question += 1;
+                            }
+                            if apply == ApplyMode::Auto {
+                                bracket.set_in_question(q);
+                            }
                         }
                         Err(e) => {
                             s.frames_skipped += 1;

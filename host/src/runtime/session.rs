@@ -211,7 +211,10 @@ fn start_sensors(
     stride: u32,
     blocking: bool,
 ) -> Result<SensorThread> {
-    let (tx, rx) = bounded::<PoseSample>(256);
+    // In simulation the loop waits for the sensor threads when their queues are full: short queues keep it within
+    // ≈0.3 s of what the odometry, map and recalibration have seen, as on the robot, where the loop runs at wall
+    // time and the threads keep up or drop.
+    let (tx, rx) = bounded::<PoseSample>(if blocking { 8 } else { 256 });
     let h = std::thread::Builder::new()
         .name("sensors".into())
         .spawn(move || {
@@ -468,7 +471,7 @@ pub fn run(mut opts: RunOptions) -> Result<RunOutput> {
         let odom_tx = if cfg.odometry.enabled {
             let lio = cfg.files.lio.as_deref().map(|p| cfg.open(p)).transpose()?;
             let odo = Odometry::new(lio.as_ref(), model.t_base_imu(), model.t_base_lidar())?;
-            let (tx, rx) = bounded::<SensorEvent>(1024);
+            let (tx, rx) = bounded::<SensorEvent>(if simulated { 32 } else { 1024 });
             let placer = if cfg.gs.enabled {
                 let o = out.clone();
                 let gs_cfg = cfg.files.gs.as_deref().map(|p| cfg.open(p)).transpose()?;
