@@ -470,6 +470,12 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         if conn.sim && !faults.is_empty() {
             bail!("--fault needs the in-process twin (--sim with the native backend)");
         }
+        if conn.port.is_some() && conn.return_delay_us.is_none() {
+            // What the robot's servos are set to, as `run` takes it (host.toml [bus]): the driver refuses replies
+            // sooner than the return delay it is told allows, so the factory 500 µs against servos set to 0 loses
+            // every reply after the first few.
+            conn.return_delay_us = Some(rcfg.bus.return_delay_us);
+        }
         let open = open_bus(&conn)?;
         BusSource::Open { bus: open.bus, keep: open.server.map(|s| Box::new(s) as Box<dyn std::any::Any>) }
     };
