@@ -129,8 +129,10 @@ js = DataReader(dp, Topic(dp, "rt/joint_states", JointState), qos=qos)
 od = DataReader(dp, Topic(dp, "rt/odom", Odometry), qos=qos)
 com = DataReader(dp, Topic(dp, "rt/gait/com", PointStamped), qos=qos)
 cmd = DataWriter(dp, Topic(dp, "rt/cmd_walk", Twist), qos=qos)
-img = DataReader(dp, Topic(dp, "rt/camera/image_raw", Image), qos=qos)
-info = DataReader(dp, Topic(dp, "rt/camera/camera_info", CameraInfo), qos=qos)
+# Sensor topics are offered best effort (ROS 2's SensorDataQoS, msgs::topics): a reliable reader would not match.
+sensor_qos = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(5))
+img = DataReader(dp, Topic(dp, "rt/camera/image_raw", Image), qos=sensor_qos)
+info = DataReader(dp, Topic(dp, "rt/camera/camera_info", CameraInfo), qos=sensor_qos)
 out = {"joint_states": 0, "odom": 0, "names": [], "com_x": [], "odom_frame": "", "images": 0, "image": {},
        "infos": 0, "info": {}}
 def pump():

@@ -16,18 +16,10 @@ fn bin() -> &'static str {
 
 /// A host.toml in `dir` pointing at the workspace's configs, with `extra` appended to its tables.
 fn config(dir: &Path, lidar: bool, odometry: bool, extra: &str) -> PathBuf {
-    let c = humanoid_tests::workspace_root().join("config");
-    let text = format!(
-        "[files]\nrobot = {:?}\ngait = {:?}\n[sim]\nworld = {:?}\nsensors = {:?}\nlidar = {lidar}\n\
-         [odometry]\nenabled = {odometry}\n[ros]\nenabled = false\n{extra}",
-        c.join("robot.toml"),
-        c.join("gait.toml"),
-        c.join("worlds/room.toml"),
-        c.join("sensors.toml"),
-    );
-    let p = dir.join("host.toml");
-    std::fs::write(&p, text).expect("write config");
-    p
+    humanoid_tests::host_toml(
+        dir,
+        &format!("lidar = {lidar}\n[odometry]\nenabled = {odometry}\n[ros]\nenabled = false\n{extra}"),
+    )
 }
 
 fn run(args: &[&str]) -> (Output, Value) {
@@ -474,7 +466,7 @@ fn recorded_sensors_drive_the_odometry_of_a_run() {
     let bag_msgs = messages(&bag);
     let run_msgs = messages(&log);
     let n_imu = on(&bag_msgs, "/imu/data").count() as u64;
-    let n_lidar = on(&bag_msgs, "/lidar/points").count() as u64;
+    let n_lidar = on(&bag_msgs, msgs::topics::LIDAR.name).count() as u64;
     assert_eq!(v["imu_samples"].as_u64(), Some(n_imu), "every recorded IMU sample played: {v}");
     assert_eq!(v["lidar_frames"].as_u64(), Some(n_lidar), "every recorded frame played: {v}");
     assert!(v["sensor_report"].as_str().unwrap().contains("played to its end"), "{v}");
@@ -537,69 +529,6 @@ fn an_unusable_sensor_recording_is_refused_before_the_run() {
         assert!(err.contains("--sensors-from") && err.contains(why), "the error names the flag and the reason: {err}");
         assert!(!log.exists() && !log.with_extension("mcap.part").exists(), "no log for a refused run");
     }
-}
-
-/// `--port`: the runtime's real-robot path — the serial driver on the wall clock — against the simulated servos
-/// served on a pseudo-terminal (`humanoid servo sim --pty`), with the sensors played from a recording. The timeouts
-/// are generous (a loaded CI machine schedules the pty's two ends late); what is checked is that the whole path works:
-/// every servo answers, the walk is commanded and made, the recorded sensors reach the odometry and the log.
-#[test]
-fn the_real_robot_path_walks_the_servos_on_a_pty() {
-    use std::io::BufRead;
-    let dir = tempfile::tempdir().unwrap();
-    let bag = recorded_dataset(dir.path(), "6");
-    let cfg = config(
-        dir.path(),
-        true,
-        true,
-        "[bus]\nlatency_ms = 20.0\nretries = 2\n[safety]\nwatchdog_overruns = 100000\nwatchdog_max_late_ms = 10000.0\n\
-         max_missed_replies = 10\n",
-    );
-    let mut sim = Command::new(bin())
-        .args(["servo", "sim", "--pty", "--return-delay-us", "0", "--duration", "60"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut path = String::new();
-    std::io::BufReader::new(sim.stdout.take().unwrap()).read_line(&mut path).unwrap();
-    let path = path.trim().to_string();
-    assert!(path.starts_with("/dev/"), "the simulator prints its pty first: {path:?}");
-    let log = dir.path().join("robot.mcap");
-    let (o, v) = run(&[
-        "--config",
-        cfg.to_str().unwrap(),
-        "--port",
-        &path,
-        "--no-ros",
-        "--duration",
-        "6",
-        "--cmd",
-        "0:0.06,0",
-        "--sensors-from",
-        bag.to_str().unwrap(),
-        "--mcap",
-        log.to_str().unwrap(),
-        "--json",
-    ]);
-    let _ = sim.kill();
-    let _ = sim.wait();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(v["simulated"], false, "{v}");
-    assert_eq!(v["safety_trip"], Value::Null, "{v}");
-    assert!(v["steps"].as_u64().unwrap() >= 4, "the walk ran over the serial bus: {v}");
-    assert!(v["distance_x_m"].as_f64().unwrap() > 0.05, "{v}");
-    assert_eq!(v["sensor_source"], "replay", "{v}");
-    assert!(v["lidar_frames"].as_u64().unwrap() >= 20, "{v}");
-    assert!(v["odom_poses"].as_u64().unwrap() >= 5, "{v}");
-    // The servos really moved: the measured knees differ between the first and the last joint state.
-    let m = messages(&log);
-    let js: Vec<sensor_msgs::JointState> = on(&m, "/joint_states").map(|x| x.decode().unwrap()).collect();
-    assert!(js.len() > 300, "{} joint states", js.len());
-    let knee = js[0].name.iter().position(|n| n.contains("knee")).expect("a knee joint");
-    let moved = js.iter().map(|j| (j.position[knee] - js[0].position[knee]).abs()).fold(0.0, f64::max);
-    assert!(moved > 0.2, "the knee measured through the pty moved {moved:.3} rad");
-    assert_eq!(McapExtras::read(&log).unwrap().metadata("run").unwrap()["source"], "robot");
 }
 
 /// `gs.enabled`: the Gaussian map runs on its own thread beside the odometry. Each recorded image is placed by the

@@ -34,6 +34,42 @@ fn walks_the_simulated_robot_and_prints_a_summary() {
     }
 }
 
+/// `walk` is the runtime with a fixed plan: the same safety checks as `run` stop it, and it exits 1 after its
+/// summary. A silent servo (its second missed reply), an overload, a loop that overruns its ticks (the factory
+/// 500 µs return delay makes an 18-servo cycle ≈ 12 ms, over the 10 ms tick).
+#[test]
+fn walk_has_the_runtime_safety_checks() {
+    for (extra, kind) in [
+        (vec!["--fault", "5:no-reply@3"], "no_reply"),
+        (vec!["--fault", "3:overload@3"], "servo_error"),
+        (vec!["--return-delay-us", "500"], "watchdog"),
+    ] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mcap = dir.path().join("walk.mcap");
+        let mut args = vec!["walk", "--sim", "--steps", "10", "--crouch-time", "1", "--json"];
+        args.extend(["--mcap", mcap.to_str().unwrap()]);
+        args.extend(extra.iter().copied());
+        let (ok, out, err) = run(&args);
+        assert!(!ok, "{extra:?}: a trip exits 1: {out}");
+        let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}\n{err}"));
+        assert_eq!(v["safety_trip"]["kind"], kind, "{extra:?}: {v}");
+        assert_eq!(v["stopped_early"], true, "{v}");
+        assert!(v["steps"].as_u64().unwrap() < 10, "stopped before the plan's end: {v}");
+        if kind == "no_reply" {
+            assert_eq!(v["safety_trip"]["id"], 5, "{v}");
+        }
+        // The log closed cleanly, with the trip in it.
+        let rec = msgs::Recording::open(&mcap).expect("the walk's log");
+        assert!(rec.is_complete());
+        let events: Vec<String> = rec
+            .messages_on(&["/runtime/events"])
+            .unwrap()
+            .map(|m| m.decode::<msgs::ros::std_msgs::String>().unwrap().data)
+            .collect();
+        assert!(events.iter().any(|e| e.contains("safety_trip")), "{extra:?}: {events:?}");
+    }
+}
+
 #[test]
 fn refuses_bad_walks_with_a_clear_error() {
     for (args, needle) in [
@@ -102,9 +138,9 @@ with open(sys.argv[1], 'rb') as f:
         if t in ('/joint_states', '/joint_targets'):
             checks['names'].add(len(msg.name) * 1000 + len(msg.position))
         elif t == '/gait/com':
-            checks['com_z_min'] = min(checks['com_z_min'], msg.pose.position.z)
+            checks['com_z_min'] = min(checks['com_z_min'], msg.point.z)
         elif t in ('/gait/zmp', '/gait/zmp_ref'):
-            checks['zmp_z'].add(msg.pose.position.z)
+            checks['zmp_z'].add(msg.point.z)
         elif t == '/tf':
             checks['tf_sizes'].add(len(msg.transforms))
 print(json.dumps({'total': total, 'counts': counts, 'encodings': sorted(encodings),
@@ -120,27 +156,36 @@ print(json.dumps({'total': total, 'counts': counts, 'encodings': sorted(encoding
     // Two steps: 1 s start, 2 × 0.4 s, 1.5 s stop at 100 Hz ≈ 330 gait ticks, plus the crouch ramps.
     let gait = count("/gait/com");
     assert!((250..=1000).contains(&gait), "{v}");
-    for t in ["/gait/zmp", "/gait/zmp_ref", "/tf"] {
+    for t in ["/gait/zmp", "/gait/zmp_ref"] {
         assert_eq!(count(t), gait, "{t}: {v}");
     }
+    // The runtime's log: every tick's joints, targets, raw status and /tf, the gait's topics on walking ticks.
     let targets = count("/joint_targets");
     assert!(targets > gait, "targets include the crouch: {v}");
-    assert!(count("/joint_states") * 10 >= targets * 9, "measured nearly every tick: {v}");
+    assert_eq!(count("/joint_states"), targets, "measured every tick: {v}");
+    assert_eq!(count("/tf"), targets, "{v}");
+    assert_eq!(count("/servo/status"), targets, "{v}");
     assert_eq!(v["names"], serde_json::json!([18018]), "18 names and positions: {v}");
     assert!(v["com_z_min"].as_f64().unwrap() > 0.1, "{v}");
-    assert_eq!(v["tf_sizes"], serde_json::json!([3]), "{v}");
+    // base → head, head → camera, base → l_foot, base → r_foot.
+    assert_eq!(v["tf_sizes"], serde_json::json!([4]), "{v}");
     assert_eq!(v["zmp_z"], serde_json::json!([0.0]), "{v}");
 }
 
 // ---- physics in the loop (issue 6) ----
 
-/// `humanoid walk --sim --physics --json` with `extra` flags; the parsed summary and stderr.
+/// `humanoid walk --sim --physics --json` with `extra` flags; the parsed summary and stderr. A walk that a safety
+/// trip (a fall included) ended exits 1 after printing its summary.
 fn physics_walk(extra: &[&str]) -> (serde_json::Value, String) {
     let mut args = vec!["walk", "--sim", "--physics", "--crouch-time", "1", "--json"];
     args.extend_from_slice(extra);
     let (ok, out, err) = run(&args);
-    assert!(ok, "{args:?}\nstdout {out}\nstderr {err}");
-    let v: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON object");
+    let v: serde_json::Value = serde_json::from_str(out.trim())
+        .unwrap_or_else(|_| panic!("{args:?}: one JSON object\nstdout {out}\nstderr {err}"));
+    assert_eq!(ok, v["safety_trip"].is_null(), "{args:?}: exits 1 exactly when a trip ended it\n{v}\n{err}");
+    if !ok {
+        assert!(err.contains("safety trip"), "{err}");
+    }
     for key in ["distance_m", "speed_mps", "heading_drift_deg", "peak_tilt_deg", "max_servo_load", "max_servo_temp_c"] {
         assert!(v[key].is_number(), "{key} in {v}");
     }
@@ -164,6 +209,7 @@ fn physics_walk_of_twenty_steps_covers_the_distance_without_falling() {
     let (mcap_s, plot_s) = (mcap.to_string_lossy().into_owned(), plot.to_string_lossy().into_owned());
     let (v, err) = physics_walk(&["--steps", "20", "--mcap", mcap_s.as_str(), "--plot", plot_s.as_str()]);
     assert_eq!(v["fell"], false, "{v}");
+    assert!(v["fall"].is_null() && v["fall_detection"] == "imu", "no false alarm from the IMU: {v}");
     assert_eq!(v["steps"], 20, "{v}");
     assert!(f(&v, "distance_m") >= 0.8, "{v}");
     assert!(f(&v, "peak_tilt_deg") < 12.0, "{v}");
@@ -229,4 +275,43 @@ fn physics_walk_of_a_bad_gait_falls_and_says_so() {
     assert!(v["fell_at_s"].is_number(), "{v}");
     assert!(f(&v, "peak_tilt_deg") > 30.0 || v["stopped_early"] == true, "{v}");
     assert!(err.contains("FELL"), "{err}");
+}
+
+/// Falls as the robot sees them — its IMU's attitude and its measured legs, no simulator truth — against the
+/// physics' own truth (pelvis height or tilt, physics.toml `[fall]`), over the falls the other tests make (the
+/// paper's baseline, the bad gait, hard shoves) and the shoves the walker survives: every fall seen within 150 ms of
+/// the truth, no false alarm. (Twenty steps of the default gait without an alarm: the twenty-step test.)
+#[test]
+fn imu_fall_detection_agrees_with_the_physics_truth() {
+    let cfg = |name: &str| format!("{}/../config/{name}", env!("CARGO_MANIFEST_DIR"));
+    let mut cases: Vec<Vec<String>> = vec![
+        vec!["--config".into(), cfg("gait_baseline.toml")],
+        vec!["--config".into(), cfg("gait_bad.toml")],
+        vec!["--steps".into(), "10".into(), "--push".into(), "1.2@3".into()],
+        vec!["--steps".into(), "10".into(), "--push".into(), "-1.2@3".into()],
+    ];
+    for impulse in ["0.25", "-0.25", "0.4", "-0.4"] {
+        for at in ["2", "3", "4"] {
+            cases.push(vec!["--steps".into(), "10".into(), "--push".into(), format!("{impulse}@{at}")]);
+        }
+    }
+    let (mut falls, mut stood, mut worst_ms) = (0, 0, 0.0f64);
+    for args in &cases {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let (v, _) = physics_walk(&a);
+        assert_eq!(v["fall_detection"], "imu", "{v}");
+        if v["fell"] == true {
+            falls += 1;
+            let delay =
+                v["fall"]["delay_ms"].as_f64().unwrap_or_else(|| panic!("{args:?}: fell but not detected: {v}"));
+            assert!(delay.abs() <= 150.0, "{args:?}: detected {delay:.0} ms from the truth: {v}");
+            assert_eq!(v["safety_trip"]["kind"], "fell", "{v}");
+            worst_ms = worst_ms.max(delay.abs());
+        } else {
+            stood += 1;
+            assert!(v["fall"].is_null() && v["safety_trip"].is_null(), "{args:?}: a false alarm: {v}");
+        }
+    }
+    eprintln!("{falls} falls (worst {worst_ms:.0} ms from the truth), {stood} walks that stood, no false alarm");
+    assert!(falls >= 4 && stood >= 4, "the cases cover both: {falls} falls, {stood} stood");
 }

@@ -9,6 +9,22 @@ pub fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
 }
 
+/// A `host.toml` in `dir` for `humanoid run` on the simulated robot: the workspace's robot, gait, room world and
+/// sensors, then `extra` (which goes on inside `[sim]` until it opens its own table).
+pub fn host_toml(dir: &Path, extra: &str) -> PathBuf {
+    let c = workspace_root().join("config");
+    let text = format!(
+        "[files]\nrobot = {:?}\ngait = {:?}\n[sim]\nworld = {:?}\nsensors = {:?}\n{extra}",
+        c.join("robot.toml"),
+        c.join("gait.toml"),
+        c.join("worlds/room.toml"),
+        c.join("sensors.toml"),
+    );
+    let p = dir.join("host.toml");
+    std::fs::write(&p, text).expect("write host.toml");
+    p
+}
+
 /// `../shared` beside the project root: read-only reference data.
 pub fn shared_dir() -> PathBuf {
     workspace_root().join("..").join("shared")
