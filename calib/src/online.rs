@@ -96,6 +96,8 @@ struct Recovery {
     /// The bracket before the first update (restored if the updates do not converge).
     t_camera_head_before: Isometry3<f64>,
     updates: usize,
+    /// Of those, applied (not rejected): while none is, the bracket is not changing.
+    applied: usize,
     /// Frames in a row at the reference level since the last update.
     good: usize,
 }
@@ -371,6 +373,7 @@ impl OnlineCalibrator {
                     reference: self.baseline.unwrap_or(baseline),
                     t_camera_head_before: self.t_camera_head,
                     updates: 0,
+                    applied: 0,
                     good: 0,
                 });
                 if recovering.updates >= self.cfg.max_updates {
@@ -416,6 +419,7 @@ impl OnlineCalibrator {
                         );
                         if let Some(r) = self.recovery.as_mut() {
                             r.updates += 1;
+                            r.applied += usize::from(ev.rejected.is_none());
                             r.good = 0;
                         }
                         self.log.push(ev.clone());
@@ -656,9 +660,10 @@ impl OnlineCalibrator {
     }
 
     /// The bracket is in question now: the last frame's residual was high, an impact awaits its update, or a change
-    /// is still being corrected. (A map should not fuse images placed by it until this clears.)
+    /// is still being corrected by applied updates. (A map should not fuse images placed by it until this clears;
+    /// while every estimate is rejected the bracket is not changing, and waiting would only delay the map.)
     pub fn is_in_question(&self) -> bool {
-        self.above > 0 || self.impact.is_some() || self.recovery.is_some()
+        self.above > 0 || self.impact.is_some() || self.recovery.as_ref().is_some_and(|r| r.applied > 0)
     }
 
     /// Re-estimations since a change have not yet brought the residual back to its level before it.
