@@ -117,6 +117,9 @@ pub(crate) struct Exchange {
     /// Earliest moment the first reply can be complete, and each further one's wire time; `None`: not enforced.
     earliest: Option<(Instant, Duration)>,
     accepted: u32,
+    /// Complete replies that came sooner than the wire allows after this request (a late reply of an earlier one,
+    /// or servos answering faster than the return delay the driver was told).
+    early: u32,
     anomaly: bool,
     echo_seen: bool,
     distinct_answer: bool,
@@ -145,6 +148,7 @@ impl Exchange {
             unattributed: None,
             earliest: None,
             accepted: 0,
+            early: 0,
             anomaly: false,
             echo_seen: false,
             distinct_answer: false,
@@ -233,6 +237,7 @@ impl Exchange {
                         {
                             // Complete before our request could have been answered: a late reply to an earlier one.
                             self.stray += 1;
+                            self.early += 1;
                             self.anomaly = true;
                             continue;
                         }
@@ -307,6 +312,7 @@ impl Exchange {
         let mut unattributed = self.unattributed;
         let mut truncated_reported = false;
         let mut dirty = self.anomaly;
+        let early = self.early;
         let out = self
             .expect
             .ids
@@ -321,7 +327,7 @@ impl Exchange {
                         truncated_reported = true;
                         ServoError::Truncated { id, op, got: pending }
                     } else {
-                        ServoError::Timeout { id, op, timeout }
+                        ServoError::Timeout { id, op, timeout, early }
                     })
                 });
                 if matches!(r, Err(ref e) if e.is_transient()) {

@@ -7,12 +7,26 @@ use crate::protocol::EncodeError;
 use crate::status::StatusBits;
 use crate::table::ValueError;
 
+fn early_hint(early: u32) -> String {
+    if early == 0 {
+        return String::new();
+    }
+    format!(
+        " ({early} repl{} came sooner than the configured return delay allows: a late reply of an earlier request, or \
+         servos whose return delay (register 7) is shorter than the driver was told: --return-delay-us, \
+         [bus] return_delay_us)",
+        if early == 1 { "y" } else { "ies" }
+    )
+}
+
 /// Everything a bus operation can report. Per-servo variants carry the servo id; nothing is ever returned as data that
 /// did not arrive in this transaction.
 #[derive(Debug, thiserror::Error)]
 pub enum ServoError {
-    #[error("servo {id}: no reply to {op} within {:.2} ms", timeout.as_secs_f64() * 1e3)]
-    Timeout { id: u8, op: &'static str, timeout: Duration },
+    /// `early`: replies in the same transaction that came sooner than the wire allows (named in the message: the
+    /// usual cause is servos set to a shorter return delay than the driver was told).
+    #[error("servo {id}: no reply to {op} within {:.2} ms{}", timeout.as_secs_f64() * 1e3, early_hint(*early))]
+    Timeout { id: u8, op: &'static str, timeout: Duration, early: u32 },
     #[error("servo {id}: reply to {op} truncated ({got} bytes of a frame arrived before the deadline)")]
     Truncated { id: u8, op: &'static str, got: usize },
     #[error("servo {id}: corrupted reply to {op} ({source}); noise on the bus, or two servos sharing id {id}")]

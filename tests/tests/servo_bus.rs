@@ -316,6 +316,39 @@ fn pacing_makes_the_wire_time_real() {
     assert!(dt >= floor, "{dt:?} < {floor:?}");
 }
 
+/// Servos that answer sooner than the driver was told they can (return delay 0, driver told the factory 500 µs): the
+/// driver refuses the impossible replies, and the error says why, pointing at the setting.
+#[test]
+fn a_return_delay_shorter_than_configured_is_named() {
+    let twin = hil_sim::shared_bus(
+        &SimBusConfig { servos: 18, pacing: true, return_delay_us: Some(0), ..SimBusConfig::default() },
+        &ServoParams::default(),
+    );
+    let server = PtyServer::spawn(twin).expect("pty");
+    let port = SerialTransport::open(server.path().to_str().unwrap(), 1_000_000).expect("open pty");
+    let told = BusConfig { return_delay: Duration::from_micros(500), ..BusConfig::default() };
+    let mut bus = Bus::new(port, told);
+    let r = bus.sync_read_state(&IDS, StateFields::Full).expect("the request goes out");
+    let errors: Vec<String> = r.iter().filter_map(|(_, r)| r.as_ref().err()).map(|e| e.to_string()).collect();
+    assert!(!errors.is_empty(), "replies faster than possible are not taken");
+    assert!(
+        errors.iter().any(|e| e.contains("sooner than the configured return delay") && e.contains("register 7")),
+        "{errors:?}"
+    );
+    // Told the truth, every servo answers.
+    let mut bus = Bus::new(bus.into_transport(), BusConfig { return_delay: Duration::ZERO, ..BusConfig::default() });
+    std::thread::sleep(Duration::from_millis(20));
+    let mut ok = false;
+    for _ in 0..3 {
+        let r = bus.sync_read_state(&IDS, StateFields::Full).expect("the request goes out");
+        if r.iter().all(|(_, r)| r.is_ok()) {
+            ok = true;
+            break;
+        }
+    }
+    assert!(ok, "with the right return delay every servo answers");
+}
+
 #[test]
 fn async_bus_over_a_pty_with_tokio_serial() {
     let server = PtyServer::spawn(sim(18, true)).expect("pty");

@@ -201,7 +201,7 @@ mod tests {
     fn monitor_trips_on_error_bits_at_once_and_on_silence_after_the_threshold() {
         let mut m = ServoMonitor::new(18, 2);
         let timeout: Result<(), ServoError> =
-            Err(ServoError::Timeout { id: 3, op: "SYNC_READ", timeout: Duration::from_millis(1) });
+            Err(ServoError::Timeout { id: 3, op: "SYNC_READ", timeout: Duration::from_millis(1), early: 0 });
         assert!(m.observe(2, 3, &timeout).is_none());
         assert!(matches!(m.observe(2, 3, &timeout), Some(Trip::NoReply { id: 3, missed: 2, .. })));
         assert!(m.observe(2, 3, &Ok(())).is_none());
