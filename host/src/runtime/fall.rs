@@ -339,7 +339,7 @@ mod tests {
     fn sample(t: f64, gyro: Vector3<f64>, accel: Vector3<f64>) -> ImuSample {
         ImuSample {
             stamp: Stamp::from_secs_f64(t),
-            frame_id: "imu".into(),
+            frame_id: msgs::frames::IMU.into(),
             angular_velocity: gyro,
             linear_acceleration: accel,
             orientation: None,

@@ -135,7 +135,7 @@ pub fn start(
         every: every.max(1) as u64,
         seen: 0,
         pending: VecDeque::new(),
-        poses: Trajectory::new("odom", "base"),
+        poses: Trajectory::new(msgs::frames::ODOM, msgs::frames::BASE),
         tx,
         blocking,
         dropped: dropped.clone(),
@@ -197,7 +197,7 @@ impl GsPlacer {
         }
         // Poses older than any image still to come are not needed (images arrive in stamp order).
         if self.poses.len() > 64 {
-            let mut recent = Trajectory::new("odom", "base");
+            let mut recent = Trajectory::new(msgs::frames::ODOM, msgs::frames::BASE);
             for (t, p) in &self.poses.samples()[self.poses.len() - 8..] {
                 recent.push(*t, *p);
             }
@@ -267,7 +267,10 @@ fn map_thread(
         }
         map_ms.push(rep.ms_mapping);
         let stamp = Stamp(rep.stamp_ns);
-        publish(stamp, gm::PoseStamped { header: header(stamp, "odom"), pose: pose_to_ros(&rep.t_world_camera) });
+        publish(
+            stamp,
+            gm::PoseStamped { header: header(stamp, msgs::frames::ODOM), pose: pose_to_ros(&rep.t_world_camera) },
+        );
     }
     // The map that is written or scored gets the same final refinement over its keyframes as `humanoid slam map`'s.
     let mut ms_final_refine = 0.0;

@@ -88,7 +88,14 @@ impl Odometry {
 /// the filter's [rotation, translation] to ROS's [translation, rotation].
 pub fn to_ros(p: &OdomPose) -> msgs::ros::nav_msgs::Odometry {
     let v_base = p.t_odom_base.rotation.inverse() * p.v_odom;
-    let mut m = msgs::convert::odometry(p.stamp, "odom", "base", &p.t_odom_base, &v_base, &Vector3::zeros());
+    let mut m = msgs::convert::odometry(
+        p.stamp,
+        msgs::frames::ODOM,
+        msgs::frames::BASE,
+        &p.t_odom_base,
+        &v_base,
+        &Vector3::zeros(),
+    );
     for r in 0..6 {
         for c in 0..6 {
             let (rr, cc) = ((r + 3) % 6, (c + 3) % 6);
