@@ -114,13 +114,23 @@ pub fn flag_or_shipped(flag: Option<&Path>, name: &str) -> Result<ConfigText> {
 }
 
 /// A path written inside a config file `base` (host.toml's `[files]`, `[sim]`): absolute as it is; relative to the
-/// file's folder; inside a built-in file, the shipped file of that name.
+/// file's folder; inside a built-in file, the shipped file of that name. A user's host.toml that names a shipped
+/// file (`robot.toml`, `worlds/lab.toml`: the defaults of the keys it leaves out) without having it beside itself
+/// gets the shipped one, so a host.toml of one table works anywhere; any other missing file is an error naming it.
 pub fn resolve(base: Option<&Path>, rel: &Path) -> Result<ConfigText> {
     if rel.is_absolute() {
         return file(rel);
     }
     match base {
-        Some(dir) => file(&dir.join(rel)),
+        Some(dir) => {
+            let p = dir.join(rel);
+            let name = rel.to_string_lossy();
+            if !p.exists() && builtin(&name).is_some() {
+                tracing::debug!("{} not found: the shipped {name}", p.display());
+                return shipped(&name);
+            }
+            file(&p)
+        }
         None => shipped(&rel.to_string_lossy()),
     }
 }
@@ -299,6 +309,9 @@ mod tests {
         assert_eq!(r.text, "x");
         let e = format!("{:#}", resolve(Some(dir.path()), Path::new("nope.toml")).unwrap_err());
         assert!(e.contains("nope.toml"), "{e}");
+        // A shipped name not beside the user's file: the shipped one (a host.toml of one table works anywhere).
+        let r = resolve(Some(dir.path()), Path::new("gait.toml")).unwrap();
+        assert!(r.text.contains("[walk]"), "the shipped gait.toml");
         let e = format!("{:#}", shipped("nope.toml").unwrap_err());
         assert!(e.contains("robot.toml"), "lists the shipped names: {e}");
         assert!(world_names().contains(&"lab"));
