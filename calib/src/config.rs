@@ -524,6 +524,8 @@ impl CalibConfig {
         pos("online.gate_px", o.gate_px)?;
         pos("online.max_sigma_deg", o.max_sigma_deg)?;
         nonneg("online.search_deg", o.search_deg)?;
+        pos("online.translation_prior_m", o.translation_prior_m)?;
+        nonneg("online.damping", o.damping)?;
         nonneg("online.cooldown_s", o.cooldown_s)?;
         nonneg("online.update_s", o.update_s)?;
         if o.update_s >= o.window_s {
@@ -571,11 +573,6 @@ impl CalibConfig {
             return Err(err("solver.starts", format!("{} must be >= 1", s.starts)));
         }
         pos("solver.occlusion_cell_px", s.occlusion_cell_px)?;
-        let o = &self.online;
-        pos("online.translation_prior_m", o.translation_prior_m)?;
-        if o.damping.is_nan() || o.damping < 0.0 {
-            return Err(err("online.damping", format!("{} must be >= 0", o.damping)));
-        }
         Ok(())
     }
 }

@@ -62,6 +62,15 @@ impl ConfigText {
         }
     }
 
+    /// The file's own name (`lab.toml`), wherever it was read from: what a recording may say without depending on
+    /// where the checkout or the config folder lives.
+    pub fn file_name(&self) -> String {
+        match &self.source {
+            Source::File(p) => p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            Source::BuiltIn(n) => n.rsplit('/').next().unwrap_or(n).to_string(),
+        }
+    }
+
     /// A path for loaders that want one in their messages.
     pub fn path(&self) -> PathBuf {
         PathBuf::from(self.name())

@@ -94,7 +94,7 @@ fn load(inputs: &RunInputs) -> anyhow::Result<Loaded> {
     let cfg = SensorsConfig::from_toml_str(&sc.text, &sc.path()).context("--sensors")?;
     let model = configs::robot(inputs.robot.as_deref()).context("--robot")?;
     // The file name, not the path: the recording must not depend on where the checkout lives.
-    let world_label = wc.path().file_name().map(|n| n.to_string_lossy().replace(" (built in)", "")).unwrap_or_default();
+    let world_label = wc.file_name();
     Ok(Loaded { world, world_label, cfg, model })
 }
 
