@@ -153,7 +153,7 @@ fn run_on_the_port_walks_with_every_device_a_twin_and_survives_a_pulled_sensor()
         assert!(rec.count(t) > 0, "{t} missing from the log");
     }
     if humanoid_tests::python_with(&["cyclonedds"]).is_some() {
-        for t in ["/camera/image_raw", "/camera/camera_info", "/camera/depth"] {
+        for t in ["/camera/image_raw/compressed", "/camera/camera_info", "/camera/depth"] {
             assert!(rec.count(t) > 50, "{t}: {} in the log", rec.count(t));
         }
     }

@@ -71,17 +71,20 @@ fn realsense_and_livox_ros2_topics_reach_the_run_as_its_own_sensors() {
     assert!(refused <= 2, "{report}");
     assert!(refused == 0 || report.contains("before any camera_info"), "{report}");
     let rec = msgs::Recording::open(&log).unwrap();
-    assert!(rec.count("/camera/image_raw") >= 30, "{} images", rec.count("/camera/image_raw"));
+    // The log keeps the images as JPEG (log.image_format).
+    let jpeg = msgs::topics::CAMERA_IMAGE_COMPRESSED.name;
+    assert!(rec.count(jpeg) >= 30, "{} images", rec.count(jpeg));
     assert!(rec.count("/camera/depth") >= 30, "{} depth images", rec.count("/camera/depth"));
     assert!(rec.count("/livox/lidar") >= 30, "{} LiDAR frames", rec.count("/livox/lidar"));
     assert!(rec.count("/imu/data") >= 600, "{} IMU samples", rec.count("/imu/data"));
     let mut checked = [false; 3];
-    for m in rec.messages_on(&["/camera/image_raw", "/livox/lidar", "/imu/data"]).unwrap() {
+    for m in rec.messages_on(&[jpeg, "/livox/lidar", "/imu/data"]).unwrap() {
         match m.topic.as_str() {
-            "/camera/image_raw" if !checked[0] => {
-                let i: sensor_msgs::Image = m.decode().unwrap();
-                assert_eq!((i.encoding.as_str(), i.width, i.height), ("rgb8", 64, 48));
-                assert_eq!(&i.data[..3], &[200, 20, 10], "bgr8 turned into rgb8");
+            t if t == jpeg && !checked[0] => {
+                let i = m.decode_image().unwrap();
+                assert_eq!((i.encoding, i.width, i.height), (msgs::ImageEncoding::Rgb8, 64, 48));
+                let near = i.data[..3].iter().zip([200u8, 20, 10]).all(|(a, b)| a.abs_diff(b) <= 8);
+                assert!(near, "bgr8 turned into rgb8 (JPEG within 8 counts): {:?}", &i.data[..3]);
                 checked[0] = true;
             }
             "/livox/lidar" if !checked[1] => {

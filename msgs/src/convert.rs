@@ -23,7 +23,9 @@ use crate::ros::geometry_msgs::{self as gm, TransformStamped};
 use crate::ros::nav_msgs::Odometry;
 use crate::ros::sensor_msgs::{self as sm, PointField};
 use crate::ros::std_msgs::Header;
-use crate::sensor::{CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, LidarPoint};
+use crate::sensor::{
+    CameraIntrinsics, Codec, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, LidarPoint,
+};
 use crate::{Stamp, StampedTransform};
 
 /// A header for `frame_id` at `stamp`.
@@ -117,6 +119,41 @@ const POINT_STEP: u32 = 24;
 
 fn field(name: &str, offset: u32, datatype: u8) -> PointField {
     PointField { name: name.to_string(), offset, datatype, count: 1 }
+}
+
+/// Coloured points as a one-row `PointCloud2` `x y z rgb` (float32; `rgb` packed `0x00RRGGBB` in a float32, the
+/// PCL/RViz convention Foxglove also reads), colours in [0, 1].
+pub fn coloured_points_to_pointcloud2(
+    stamp: Stamp,
+    frame_id: &str,
+    points: &[([f32; 3], [f32; 3])],
+) -> sm::PointCloud2 {
+    let mut data = Vec::with_capacity(points.len() * 16);
+    for (p, c) in points {
+        for v in p {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u32;
+        let rgb = (byte(c[0]) << 16) | (byte(c[1]) << 8) | byte(c[2]);
+        data.extend_from_slice(&rgb.to_le_bytes());
+    }
+    let n = points.len() as u32;
+    sm::PointCloud2 {
+        header: header(stamp, frame_id),
+        height: 1,
+        width: n,
+        fields: vec![
+            field("x", 0, PointField::FLOAT32),
+            field("y", 4, PointField::FLOAT32),
+            field("z", 8, PointField::FLOAT32),
+            field("rgb", 12, PointField::FLOAT32),
+        ],
+        is_bigendian: false,
+        point_step: 16,
+        row_step: 16 * n,
+        data,
+        is_dense: points.iter().all(|(p, _)| p.iter().all(|v| v.is_finite())),
+    }
 }
 
 impl LidarFrame {
@@ -320,6 +357,81 @@ impl Image {
     }
 }
 
+impl Image {
+    /// The image as a `sensor_msgs/CompressedImage` (rgb8 and mono8 only: depth has no lossless 8-bit form), with
+    /// image_transport's `format` string, e.g. `"rgb8; jpeg compressed bgr8"`.
+    // Inline, so the (generic) encoder is compiled in the caller's crate: the simulator's is optimised in a debug
+    // build, where msgs's is not (JPEG 53 ms a 640×480 frame there, 7 ms optimised).
+    #[inline]
+    pub fn to_ros_compressed(&self, codec: Codec) -> Result<sm::CompressedImage, MsgsError> {
+        use image::ImageEncoder;
+        let (colour, after) = match self.encoding {
+            ImageEncoding::Rgb8 => (image::ExtendedColorType::Rgb8, "bgr8"),
+            ImageEncoding::Mono8 => (image::ExtendedColorType::L8, "mono8"),
+            e => {
+                return Err(MsgsError::CompressedImage {
+                    format: codec.name().into(),
+                    stamp: self.stamp,
+                    reason: format!("{} images are not compressed (only rgb8 and mono8)", e.ros_name()),
+                });
+            }
+        };
+        // image_transport names the source encoding, then the codec and the order it handed OpenCV (bgr8 for
+        // colour); the JPEG or PNG itself is ordinary RGB.
+        let format = format!("{}; {} compressed {after}", self.encoding.ros_name(), codec.name());
+        let mut data = Vec::with_capacity(self.data.len() / 8);
+        let r = match codec {
+            Codec::Jpeg { quality } => image::codecs::jpeg::JpegEncoder::new_with_quality(
+                &mut data,
+                quality.clamp(1, 100),
+            )
+            .write_image(&self.data, self.width, self.height, colour),
+            Codec::Png => image::codecs::png::PngEncoder::new_with_quality(
+                &mut data,
+                image::codecs::png::CompressionType::Fast,
+                image::codecs::png::FilterType::Adaptive,
+            )
+            .write_image(&self.data, self.width, self.height, colour),
+        };
+        r.map_err(|e| MsgsError::CompressedImage { format: format.clone(), stamp: self.stamp, reason: e.to_string() })?;
+        Ok(sm::CompressedImage { header: header(self.stamp, &self.frame_id), format, data })
+    }
+
+    /// Reads a JPEG or PNG `sensor_msgs/CompressedImage` (the codec from `format`, else from the data's magic
+    /// bytes) as rgb8, or mono8 when `format` says the source was mono8 or the file is grey.
+    pub fn from_ros_compressed(msg: &sm::CompressedImage) -> Result<Image, MsgsError> {
+        let stamp = stamp_of(&msg.header);
+        let bad = |reason: String| MsgsError::CompressedImage { format: msg.format.clone(), stamp, reason };
+        let (source, codec) = match msg.format.split_once(';') {
+            Some((s, c)) => (s.trim(), c.trim()),
+            None => ("", msg.format.trim()),
+        };
+        let codec = codec.to_ascii_lowercase();
+        let kind = if codec.contains("jpeg") || codec.contains("jpg") {
+            image::ImageFormat::Jpeg
+        } else if codec.contains("png") {
+            image::ImageFormat::Png
+        } else if codec.contains("compresseddepth") {
+            return Err(bad("compressedDepth images are not read (depth is recorded raw)".into()));
+        } else {
+            image::guess_format(&msg.data).map_err(|_| bad("neither JPEG nor PNG data".into()))?
+        };
+        let decoded = image::load_from_memory_with_format(&msg.data, kind).map_err(|e| bad(e.to_string()))?;
+        let mono = match source {
+            "mono8" | "8UC1" => true,
+            "" => matches!(decoded.color(), image::ColorType::L8 | image::ColorType::La8),
+            _ => false,
+        };
+        let (width, height) = (decoded.width(), decoded.height());
+        let (encoding, data) = if mono {
+            (ImageEncoding::Mono8, decoded.into_luma8().into_raw())
+        } else {
+            (ImageEncoding::Rgb8, decoded.into_rgb8().into_raw())
+        };
+        Ok(Image { stamp, frame_id: msg.header.frame_id.clone(), width, height, encoding, data })
+    }
+}
+
 impl ImuSample {
     pub fn to_ros(&self) -> sm::Imu {
         let diag = |v: f64| [v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v];
@@ -434,6 +546,67 @@ impl CameraIntrinsics {
 mod tests {
     use super::*;
     use crate::ros::RosMessage;
+
+    /// A smooth colour gradient with an edge (what JPEG keeps well).
+    fn picture(w: u32, h: u32) -> Image {
+        let data = (0..h)
+            .flat_map(|y| (0..w).flat_map(move |x| [(x * 4) as u8, (y * 4) as u8, if x < w / 2 { 40 } else { 200 }]))
+            .collect();
+        Image::new(Stamp(1_700_000_000_033_333_333), "camera", w, h, ImageEncoding::Rgb8, data).expect("size")
+    }
+
+    #[test]
+    fn images_roundtrip_as_jpeg_and_png() {
+        let img = picture(48, 32);
+        let jpeg = img.to_ros_compressed(Codec::Jpeg { quality: 90 }).expect("encodes");
+        assert_eq!(jpeg.format, "rgb8; jpeg compressed bgr8");
+        assert_eq!(&jpeg.data[..2], &[0xff, 0xd8], "a JPEG file");
+        let back =
+            Image::from_ros_compressed(&sm::CompressedImage::from_cdr(&jpeg.to_cdr().expect("cdr")).expect("cdr"))
+                .expect("decodes");
+        assert_eq!((back.width, back.height, back.encoding, back.stamp), (48, 32, ImageEncoding::Rgb8, img.stamp));
+        assert_eq!(back.frame_id, "camera");
+        let err = back.data.iter().zip(&img.data).map(|(a, b)| (i32::from(*a) - i32::from(*b)).abs()).max();
+        assert!(err.is_some_and(|e| e < 40), "JPEG error {err:?}");
+        let mean = back.data.iter().zip(&img.data).map(|(a, b)| (f64::from(*a) - f64::from(*b)).abs()).sum::<f64>()
+            / img.data.len() as f64;
+        assert!(mean < 3.0, "mean JPEG error {mean}");
+
+        let png = img.to_ros_compressed(Codec::Png).expect("encodes");
+        assert_eq!(png.format, "rgb8; png compressed bgr8");
+        assert_eq!(Image::from_ros_compressed(&png).expect("decodes"), img, "PNG is lossless");
+
+        let mono = Image::new(img.stamp, "camera", 4, 2, ImageEncoding::Mono8, vec![0, 30, 60, 90, 120, 150, 180, 210])
+            .expect("size");
+        let m = mono.to_ros_compressed(Codec::Png).expect("encodes");
+        assert_eq!(m.format, "mono8; png compressed mono8");
+        assert_eq!(Image::from_ros_compressed(&m).expect("decodes"), mono);
+        // Another writer's bare format string, or none: the data's magic decides.
+        let bare = sm::CompressedImage { format: String::new(), ..png.clone() };
+        assert_eq!(Image::from_ros_compressed(&bare).expect("decodes"), img);
+        let depth = Image::from_depth_m(img.stamp, "camera", 2, 1, &[1.0, 2.0]);
+        assert!(depth.to_ros_compressed(Codec::Png).unwrap_err().to_string().contains("32FC1"));
+    }
+
+    #[test]
+    fn a_corrupt_compressed_image_is_an_error_with_its_stamp() {
+        let jpeg = picture(32, 32).to_ros_compressed(Codec::Jpeg { quality: 80 }).expect("encodes");
+        let mut broken = jpeg.clone();
+        broken.data.truncate(2);
+        let e = Image::from_ros_compressed(&broken).expect_err("two bytes are no image").to_string();
+        assert!(e.contains("1700000000.033333333") && e.contains("jpeg"), "{e}");
+        // Cut or scribbled anywhere: an error or an image, never a panic.
+        for cut in (0..jpeg.data.len()).step_by(7) {
+            let mut m = jpeg.clone();
+            m.data.truncate(cut);
+            let _ = Image::from_ros_compressed(&m);
+            let mut m = jpeg.clone();
+            m.data[cut] ^= 0x5a;
+            let _ = Image::from_ros_compressed(&m);
+        }
+        let junk = sm::CompressedImage { format: "gif".into(), data: vec![1, 2, 3], ..Default::default() };
+        assert!(Image::from_ros_compressed(&junk).unwrap_err().to_string().contains("neither JPEG nor PNG"));
+    }
 
     #[test]
     fn lidar_frame_roundtrips_through_cdr() {

@@ -38,6 +38,10 @@ pub enum MsgsError {
     PointTime { index: usize, offset_ns: i64 },
     #[error("image encoding {encoding:?} is not one of rgb8, mono8, 16UC1, 32FC1")]
     ImageEncoding { encoding: String },
+    #[error("compressed image {format:?} stamped {stamp}: {reason}")]
+    CompressedImage { format: String, stamp: crate::Stamp, reason: String },
+    #[error("topic {topic}, message {sequence} logged at {log_time}: {source}")]
+    Message { topic: String, sequence: u32, log_time: crate::Stamp, source: Box<MsgsError> },
     #[error("{encoding} image {width}x{height} has {len} data bytes, expected {expected}")]
     ImageSize { encoding: &'static str, width: u32, height: u32, len: usize, expected: usize },
     #[error("JointState {field} has {len} entries for {names} names")]

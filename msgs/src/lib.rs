@@ -24,6 +24,8 @@ pub use mcap_io::{McapExtras, McapMessage, McapReader, McapSummary, McapWriter, 
 pub use pose::{StampedTransform, Trajectory, frames};
 pub use recording::{ChannelInfo, Damage, Messages, Recording, Recovered, recover};
 pub use ros::RosMessage;
-pub use sensor::{CameraIntrinsics, Image, ImageEncoding, ImuSample, JointStateSample, LidarFrame, LidarPoint};
+pub use sensor::{
+    CameraIntrinsics, Codec, Image, ImageEncoding, ImageFormat, ImuSample, JointStateSample, LidarFrame, LidarPoint,
+};
 pub use stamp::Stamp;
 pub use topics::{TopicDef, TopicSpec};

@@ -12,7 +12,8 @@ use std::io::{BufWriter, Seek, Write};
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
 
-use crate::{MsgsError, RosMessage, Stamp, cdr};
+use crate::ros::sensor_msgs;
+use crate::{Image, MsgsError, RosMessage, Stamp, cdr};
 
 pub use crate::recording::{McapExtras, McapReader};
 
@@ -257,7 +258,29 @@ impl McapMessage {
                 expected: M::NAME,
             });
         }
-        M::from_cdr(&self.data).map_err(|source| MsgsError::Cdr { type_name: M::NAME, source })
+        M::from_cdr(&self.data).map_err(|source| self.context(MsgsError::Cdr { type_name: M::NAME, source }))
+    }
+
+    /// The image of a `sensor_msgs/Image` or a `sensor_msgs/CompressedImage` message, whichever the channel
+    /// carries (a recording's colour camera in either form, see [`crate::topics::CAMERA_COLOUR`]).
+    pub fn decode_image(&self) -> Result<Image, MsgsError> {
+        if self.schema_name == sensor_msgs::CompressedImage::NAME {
+            let m = self.decode::<sensor_msgs::CompressedImage>()?;
+            Image::from_ros_compressed(&m).map_err(|e| self.context(e))
+        } else {
+            let m = self.decode::<sensor_msgs::Image>()?;
+            Image::from_ros(&m).map_err(|e| self.context(e))
+        }
+    }
+
+    /// `e`, saying which message it is about.
+    pub fn context(&self, e: MsgsError) -> MsgsError {
+        MsgsError::Message {
+            topic: self.topic.clone(),
+            sequence: self.sequence,
+            log_time: self.log_time,
+            source: Box::new(e),
+        }
     }
 }
 

@@ -25,7 +25,7 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 
 use crate::mcap_io::{McapMessage, McapSummary, TopicSummary};
 use crate::ros::sensor_msgs;
-use crate::{MsgsError, Stamp, TopicDef, topics};
+use crate::{Image, MsgsError, Stamp, TopicDef, topics};
 
 /// The eight bytes every MCAP file starts (and a complete one ends) with.
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
@@ -494,6 +494,28 @@ impl Recording {
     /// else an older recording's `/lidar/points`); `None` when there are none.
     pub fn full_lidar_topic(&self) -> Option<TopicDef<sensor_msgs::PointCloud2>> {
         topics::LIDAR_FULL_FRAMES.into_iter().find(|t| self.count(t.name) > 0)
+    }
+
+    /// The topic of the recording's colour images: `/camera/image_raw/compressed`, else `/camera/image_raw` (see
+    /// [`topics::CAMERA_COLOUR`]); `None` when there are none.
+    pub fn colour_topic(&self) -> Option<&'static str> {
+        topics::CAMERA_COLOUR.into_iter().find(|t| self.count(t) > 0)
+    }
+
+    /// The colour images in file order, whichever form they were written in (compressed or raw); an error names
+    /// the topic and the message. Empty without a colour topic.
+    pub fn colour_images(&self) -> Result<impl Iterator<Item = Result<Image, MsgsError>> + use<>, MsgsError> {
+        let topics: Vec<&str> = self.colour_topic().into_iter().collect();
+        Ok(self.messages_on(&topics)?.map(|m| m.decode_image()))
+    }
+
+    /// The messages on `topic` decoded as its type, with their log times, in file order; an error names the topic
+    /// and the message.
+    pub fn decoded<M: crate::RosMessage>(
+        &self,
+        topic: TopicDef<M>,
+    ) -> Result<impl Iterator<Item = Result<(Stamp, M), MsgsError>> + use<M>, MsgsError> {
+        Ok(self.messages_on(&[topic.name])?.map(|m| m.decode::<M>().map(|d| (m.log_time, d))))
     }
 
     /// Every message, in file order.
@@ -1018,6 +1040,55 @@ mod tests {
             }
         }
         assert!(seen_partial > 100, "the cuts fall between messages: {seen_partial}");
+    }
+
+    /// Colour images read the same from a raw recording and a compressed one; a corrupt JPEG is an error that names
+    /// the topic and the stamp.
+    #[test]
+    fn colour_images_read_in_either_form() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let data: Vec<u8> = (0..16 * 8 * 3).map(|i| (i % 200) as u8).collect();
+        let img = Image::new(Stamp(1_000_000_007), "camera", 16, 8, crate::ImageEncoding::Rgb8, data).expect("size");
+        let write = |name: &str, compressed: Option<crate::Codec>, corrupt: bool| {
+            let path = dir.path().join(name);
+            let mut w = McapWriter::create(&path).expect("writer");
+            let raw = w.add(topics::CAMERA_IMAGE).expect("topic");
+            let comp = w.add(topics::CAMERA_IMAGE_COMPRESSED).expect("topic");
+            for k in 0..3 {
+                let mut im = img.clone();
+                im.stamp = img.stamp.add_nanos(k);
+                match compressed {
+                    None => w.write(raw, im.stamp, &im.to_ros()).expect("write"),
+                    Some(c) => {
+                        let mut m = im.to_ros_compressed(c).expect("encodes");
+                        if corrupt && k == 1 {
+                            m.data.truncate(20);
+                        }
+                        w.write(comp, im.stamp, &m).expect("write")
+                    }
+                }
+            }
+            w.finish().expect("finish");
+            Recording::open(&path).expect("opens")
+        };
+        let raw = write("raw.mcap", None, false);
+        assert_eq!(raw.colour_topic(), Some(topics::CAMERA_IMAGE.name));
+        let from_raw: Vec<Image> = raw.colour_images().expect("images").collect::<Result<_, _>>().expect("decode");
+        assert_eq!(from_raw.len(), 3);
+        assert_eq!(from_raw[0], img);
+        let png = write("png.mcap", Some(crate::Codec::Png), false);
+        assert_eq!(png.colour_topic(), Some(topics::CAMERA_IMAGE_COMPRESSED.name));
+        let from_png: Vec<Image> = png.colour_images().expect("images").collect::<Result<_, _>>().expect("decode");
+        assert_eq!(from_png, from_raw, "PNG is lossless");
+        let bad = write("bad.mcap", Some(crate::Codec::Jpeg { quality: 90 }), true);
+        let got: Vec<Result<Image, MsgsError>> = bad.colour_images().expect("images").collect();
+        assert!(got[0].is_ok() && got[2].is_ok());
+        let e = got[1].as_ref().expect_err("corrupt").to_string();
+        assert!(e.contains(topics::CAMERA_IMAGE_COMPRESSED.name) && e.contains("1.000000008"), "{e}");
+        let ts: Vec<Stamp> = raw.decoded(topics::CAMERA_IMAGE).expect("typed").map(|r| r.expect("decodes").0).collect();
+        assert_eq!(ts, [Stamp(1_000_000_007), Stamp(1_000_000_008), Stamp(1_000_000_009)]);
+        let none: Vec<_> = png.decoded(topics::CAMERA_IMAGE).expect("typed").collect();
+        assert!(none.is_empty());
     }
 
     #[test]

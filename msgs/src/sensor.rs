@@ -94,6 +94,51 @@ impl ImageEncoding {
     }
 }
 
+/// How colour images are kept in recordings and logs (`[recording] image_format` in sensors.toml, `log.image_format`
+/// in host.toml): `sensor_msgs/CompressedImage` on `<image topic>/compressed`, or the raw `sensor_msgs/Image`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageFormat {
+    /// Lossy, ≈20× smaller than raw for the simulated camera.
+    #[default]
+    Jpeg,
+    /// Lossless.
+    Png,
+    /// `sensor_msgs/Image`, as older recordings have it.
+    Raw,
+}
+
+impl ImageFormat {
+    /// The codec for a `CompressedImage`, `None` for raw.
+    pub fn codec(self, jpeg_quality: u8) -> Option<Codec> {
+        match self {
+            ImageFormat::Jpeg => Some(Codec::Jpeg { quality: jpeg_quality }),
+            ImageFormat::Png => Some(Codec::Png),
+            ImageFormat::Raw => None,
+        }
+    }
+}
+
+/// The codec of a `sensor_msgs/CompressedImage`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Codec {
+    /// Quality 1..=100.
+    Jpeg {
+        quality: u8,
+    },
+    Png,
+}
+
+impl Codec {
+    /// image_transport's word for it in the `format` string.
+    pub fn name(self) -> &'static str {
+        match self {
+            Codec::Jpeg { .. } => "jpeg",
+            Codec::Png => "png",
+        }
+    }
+}
+
 /// An image, rows top to bottom, tightly packed (`step = width * bytes_per_pixel`), little-endian pixels.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Image {

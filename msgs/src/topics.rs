@@ -70,6 +70,10 @@ pub const LIDAR_LEGACY: TopicDef<sensor_msgs::PointCloud2> =
 /// The head camera's colour image.
 pub const CAMERA_IMAGE: TopicDef<sensor_msgs::Image> =
     TopicDef::new("/camera/image_raw", SensorData, "head camera colour image");
+/// The head camera's colour image as JPEG or PNG (image_transport's `compressed` transport): what recordings and
+/// logs keep by default.
+pub const CAMERA_IMAGE_COMPRESSED: TopicDef<sensor_msgs::CompressedImage> =
+    TopicDef::new("/camera/image_raw/compressed", SensorData, "head camera colour image, JPEG or PNG");
 /// The head camera's calibration, one per image.
 pub const CAMERA_INFO: TopicDef<sensor_msgs::CameraInfo> =
     TopicDef::new("/camera/camera_info", SensorData, "head camera intrinsics, one per image");
@@ -113,6 +117,12 @@ pub const CLOCK: TopicDef<rosgraph_msgs::Clock> = TopicDef::new("/clock", Reliab
 pub const GS_CAMERA_POSE: TopicDef<geometry_msgs::PoseStamped> =
     TopicDef::new("/gs/camera_pose", Reliable, "camera pose tracked by the Gaussian map (odom)");
 /// The camera bracket `T_head_camera` in use (latched: a late subscriber gets the current one).
+/// The Gaussian map's centres with their colour (x y z rgb, at most 20 000 of them), about once a second.
+pub const GS_PREVIEW: TopicDef<sensor_msgs::PointCloud2> =
+    TopicDef::new("/gs/preview", Reliable, "Gaussian map centres with colour, for display (about 1 Hz)");
+/// The robot model as URDF (what RViz's and Foxglove's robot displays read), once at the start.
+pub const ROBOT_DESCRIPTION: TopicDef<std_msgs::String> =
+    TopicDef::new("/robot_description", Latched, "the robot model as URDF (for the viewers' robot display)");
 pub const CALIB_HEAD_CAMERA: TopicDef<geometry_msgs::TransformStamped> =
     TopicDef::new("/calib/head_camera", Latched, "camera bracket T_head_camera in use");
 /// Online recalibration: each monitored frame's residual and each update with its evidence (JSON).
@@ -127,6 +137,7 @@ pub const ALL: &[TopicSpec] = &[
     LIDAR.spec(),
     LIDAR_PREVIEW.spec(),
     CAMERA_IMAGE.spec(),
+    CAMERA_IMAGE_COMPRESSED.spec(),
     CAMERA_INFO.spec(),
     CAMERA_DEPTH.spec(),
     ODOM.spec(),
@@ -143,6 +154,8 @@ pub const ALL: &[TopicSpec] = &[
     RUNTIME_STATE.spec(),
     CLOCK.spec(),
     GS_CAMERA_POSE.spec(),
+    GS_PREVIEW.spec(),
+    ROBOT_DESCRIPTION.spec(),
     CALIB_HEAD_CAMERA.spec(),
     CALIB_EVENTS.spec(),
 ];
@@ -150,6 +163,15 @@ pub const ALL: &[TopicSpec] = &[
 /// The registry's entry for `name` (the legacy LiDAR topic included).
 pub fn spec(name: &str) -> Option<TopicSpec> {
     ALL.iter().copied().chain([LIDAR_LEGACY.spec()]).find(|t| t.name == name)
+}
+
+/// The topics a recording may carry the colour images on, compressed or raw (read both:
+/// [`crate::McapMessage::decode_image`], [`crate::Recording::colour_images`]).
+pub const CAMERA_COLOUR: [&str; 2] = [CAMERA_IMAGE_COMPRESSED.name, CAMERA_IMAGE.name];
+
+/// Whether `name` carries the colour images, in either form.
+pub fn is_camera_colour(name: &str) -> bool {
+    CAMERA_COLOUR.contains(&name)
 }
 
 /// The topics a recording may carry full LiDAR frames on, in order of preference.

@@ -22,7 +22,7 @@ use hil_sim::sensors::{RecordOptions, ScriptedMotion, SensorsConfig, World, reco
 use kinematics::{Joint, RobotModel};
 use msgs::convert::{pose_from_ros, stamp_of, transform_from_ros};
 use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
-use msgs::{CameraIntrinsics, Image, JointStateSample, LidarFrame, Recording, Stamp, Trajectory, frames, topics};
+use msgs::{CameraIntrinsics, JointStateSample, LidarFrame, Recording, Stamp, Trajectory, frames, topics};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -60,6 +60,8 @@ fn record_lab(path: &Path, duration_s: f64) {
     cfg.camera.supersample = 2; // anti-aliased, as a real camera (see the module comment)
     cfg.motion.still_s = 0.3;
     cfg.motion.ramp_s = 0.5;
+    // The map's photometric scores are against the rendered images themselves: no JPEG loss in between.
+    cfg.recording.image_format = msgs::ImageFormat::Raw;
     let motion = ScriptedMotion::new(&cfg.motion, &world, &model, SEED).expect("motion");
     let opts = RecordOptions {
         duration_s,
@@ -90,9 +92,7 @@ fn load(path: &Path) -> Sequence {
                 let o: nav_msgs::Odometry = m.decode().expect("odom");
                 truth.push(stamp_of(&o.header), pose_from_ros(&o.pose.pose));
             }
-            t if t == topics::CAMERA_IMAGE.name => {
-                images.push(Image::from_ros(&m.decode::<sensor_msgs::Image>().expect("image")).expect("image"))
-            }
+            t if topics::is_camera_colour(t) => images.push(m.decode_image().expect("image")),
             t if t == topics::CAMERA_INFO.name && info.is_none() => {
                 let ci: sensor_msgs::CameraInfo = m.decode().expect("info");
                 info = Some(CameraIntrinsics::from_camera_info(&ci).expect("intrinsics"));

@@ -125,9 +125,7 @@ fn rec() -> &'static Recording {
                     r.lidar.push((m.log_time, LidarFrame::from_pointcloud2(&pc).expect("layout"), pc));
                 }
                 t if t == topics::IMU.name => r.imu.push(m.decode().expect("Imu")),
-                t if t == topics::CAMERA_IMAGE.name => {
-                    r.images.push(Image::from_ros(&m.decode().expect("Image")).expect("image"))
-                }
+                t if topics::is_camera_colour(t) => r.images.push(m.decode_image().expect("image")),
                 t if t == topics::CAMERA_INFO.name => r.infos.push(m.decode().expect("CameraInfo")),
                 t if t == topics::CAMERA_DEPTH.name => {
                     r.depth.push(Image::from_ros(&m.decode().expect("Image")).expect("depth"))
@@ -150,7 +148,7 @@ fn topics_types_counts_and_rates() {
     let want: BTreeMap<&str, (&str, u64)> = BTreeMap::from([
         (topics::LIDAR.name, ("sensor_msgs/msg/PointCloud2", 20)),
         (topics::IMU.name, ("sensor_msgs/msg/Imu", 800)),
-        (topics::CAMERA_IMAGE.name, ("sensor_msgs/msg/Image", 60)),
+        (topics::CAMERA_IMAGE_COMPRESSED.name, ("sensor_msgs/msg/CompressedImage", 60)),
         (topics::CAMERA_INFO.name, ("sensor_msgs/msg/CameraInfo", 60)),
         (topics::CAMERA_DEPTH.name, ("sensor_msgs/msg/Image", 60)),
         (topics::JOINT_STATES.name, ("sensor_msgs/msg/JointState", 200)),
@@ -575,7 +573,7 @@ fn imu_reads_the_true_body_rate_and_gravity_plus_bias_and_noise() {
 #[test]
 fn independent_readers_decode_every_message() {
     let r = rec();
-    let Some(py) = humanoid_tests::python_with(&["mcap", "mcap_ros2", "rosbags"]) else { return };
+    let Some(py) = humanoid_tests::python_with(&["mcap", "mcap_ros2", "rosbags", "cv2"]) else { return };
     let path = r.path.to_str().expect("utf-8 path");
     let script = r#"
 import json, sys
@@ -597,6 +595,11 @@ with open(sys.argv[1], 'rb') as f:
             first[t] = [msg.angular_velocity.x, msg.linear_acceleration.z, msg.orientation_covariance[0]]
         elif t == '/camera/camera_info':
             first[t] = [msg.distortion_model, list(msg.d), list(msg.k)]
+        elif t == '/camera/image_raw/compressed':
+            import cv2, numpy as np
+            bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+            first[t] = [msg.format, list(bgr.shape), [float(bgr[:, :, c].mean()) for c in (2, 1, 0)],
+                        [msg.header.stamp.sec, msg.header.stamp.nanosec]]
         elif t == '/camera/image_raw' or t == '/camera/depth':
             first[t] = [msg.encoding, msg.width, msg.height, msg.step, len(msg.data)]
         elif t == '/ground_truth/odom':
@@ -623,7 +626,17 @@ print(json.dumps({'profile': profile, 'counts': counts, 'first': first}))
     assert_eq!(first[topics::IMU.name][2].as_f64(), Some(-1.0));
     assert_eq!(first[topics::CAMERA_INFO.name][0], "plumb_bob");
     assert_eq!(first[topics::CAMERA_INFO.name][1].as_array().map(|a| a.len()), Some(5));
-    assert_eq!(first[topics::CAMERA_IMAGE.name], serde_json::json!(["rgb8", 640, 480, 1920, 921600]));
+    // The JPEG as OpenCV decodes it: our format string, the size, and the same colours (RGB, not BGR) as ours.
+    let jpeg = &first[topics::CAMERA_IMAGE_COMPRESSED.name];
+    assert_eq!(jpeg[0], "rgb8; jpeg compressed bgr8");
+    assert_eq!(jpeg[1], serde_json::json!([480, 640, 3]));
+    let t0 = r.images[0].stamp.to_ros();
+    assert_eq!(jpeg[3], serde_json::json!([t0.sec, t0.nanosec]));
+    for c in 0..3 {
+        let ours = r.images[0].data.iter().skip(c).step_by(3).map(|&v| f64::from(v)).sum::<f64>() / (640.0 * 480.0);
+        let cv = jpeg[2][c].as_f64().expect("mean");
+        assert!((ours - cv).abs() < 0.5, "channel {c}: mean {ours} here, {cv} in OpenCV");
+    }
     assert_eq!(first[topics::CAMERA_DEPTH.name], serde_json::json!(["32FC1", 640, 480, 2560, 1228800]));
     assert_eq!(first[topics::GROUND_TRUTH.name][0], frames::BASE);
     assert_eq!(first[topics::GROUND_TRUTH.name][1].as_f64(), Some(r.truth[0].pose.pose.position.x));
@@ -655,6 +668,46 @@ with AnyReader([Path(sys.argv[1])]) as reader:
     }
     assert_eq!(v["point_step"], 24);
     assert_eq!(v["start"].as_i64(), Some(r.summary.start.nanos()));
+}
+
+/// `recording.image_format = "raw"` writes sensor_msgs/Image as older recordings have it; the reader gives the same
+/// frames from it as from the JPEG default, within the JPEG's loss.
+#[test]
+fn raw_images_on_request_read_like_the_jpeg_ones() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let images = |format: msgs::ImageFormat, name: &str| {
+        let path = dir.join(name);
+        let (world, mut cfg, model) = (lab(), config(), model());
+        cfg.recording.image_format = format;
+        let motion = ScriptedMotion::new(&cfg.motion, &world, &model, SEED).expect("motion");
+        let opts = RecordOptions {
+            duration_s: 0.2,
+            seed: SEED,
+            depth: false,
+            world_label: "lab.toml".into(),
+            motion_label: "scripted".into(),
+        };
+        let file = std::fs::File::create(&path).expect("create");
+        record(&world, &cfg, &model, &motion, &opts, std::io::BufWriter::new(file), &mut |_| {}).expect("records");
+        let rec = msgs::Recording::open(&path).expect("opens");
+        let topic = rec.colour_topic().expect("colour images");
+        let imgs: Vec<Image> = rec.colour_images().expect("reads").collect::<Result<_, _>>().expect("decodes");
+        let bytes = rec.file_len();
+        let _ = std::fs::remove_file(&path);
+        (topic, imgs, bytes)
+    };
+    let (raw_topic, raw, raw_bytes) = images(msgs::ImageFormat::Raw, "sensors_raw.mcap");
+    let (jpeg_topic, jpeg, jpeg_bytes) = images(msgs::ImageFormat::Jpeg, "sensors_jpeg.mcap");
+    assert_eq!((raw_topic, jpeg_topic), (topics::CAMERA_IMAGE.name, topics::CAMERA_IMAGE_COMPRESSED.name));
+    assert_eq!(raw.len(), 6);
+    assert_eq!(raw.len(), jpeg.len());
+    for (a, b) in raw.iter().zip(&jpeg) {
+        assert_eq!((a.stamp, a.width, a.height, a.encoding), (b.stamp, b.width, b.height, b.encoding));
+        let mean =
+            a.data.iter().zip(&b.data).map(|(x, y)| f64::from(x.abs_diff(*y))).sum::<f64>() / a.data.len() as f64;
+        assert!(mean < 4.0, "mean JPEG error {mean} counts");
+    }
+    assert!(jpeg_bytes * 3 < raw_bytes, "JPEG {jpeg_bytes} B vs raw {raw_bytes} B");
 }
 
 #[test]

@@ -242,11 +242,22 @@ pub struct RecordingConfig {
     pub truth_rate_hz: f64,
     /// Stamp of simulated t = 0, nanoseconds since the Unix epoch.
     pub start_time_ns: i64,
+    /// Colour images as `jpeg` or `png` (`sensor_msgs/CompressedImage` on `/camera/image_raw/compressed`) or `raw`
+    /// (`sensor_msgs/Image` on `/camera/image_raw`). Depth is always raw.
+    pub image_format: msgs::ImageFormat,
+    /// 1..=100.
+    pub jpeg_quality: u8,
 }
 
 impl Default for RecordingConfig {
     fn default() -> Self {
-        RecordingConfig { joint_rate_hz: 100.0, truth_rate_hz: 200.0, start_time_ns: 1_700_000_000_000_000_000 }
+        RecordingConfig {
+            joint_rate_hz: 100.0,
+            truth_rate_hz: 200.0,
+            start_time_ns: 1_700_000_000_000_000_000,
+            image_format: msgs::ImageFormat::Jpeg,
+            jpeg_quality: 90,
+        }
     }
 }
 
@@ -404,6 +415,9 @@ impl SensorsConfig {
         if r.start_time_ns < 0 {
             return Err(err("recording.start_time_ns", r.start_time_ns as f64, "must be >= 0"));
         }
+        if !(1..=100).contains(&r.jpeg_quality) {
+            return Err(err("recording.jpeg_quality", f64::from(r.jpeg_quality), "must be in 1..=100"));
+        }
         Ok(())
     }
 }
@@ -427,6 +441,14 @@ mod tests {
         assert!(e.contains("imu.rate_hz") && e.contains("-1") && e.contains("s.toml"), "{e}");
         let e = SensorsConfig::from_toml_str("[camera]\nfps = 30\n", Path::new("s.toml")).expect_err("bad").to_string();
         assert!(e.contains("fps"), "{e}");
+        let e = SensorsConfig::from_toml_str("[recording]\njpeg_quality = 0\n", Path::new("s.toml")).unwrap_err();
+        let e = e.to_string();
+        assert!(e.contains("recording.jpeg_quality") && e.contains("s.toml"), "{e}");
+        let e = SensorsConfig::from_toml_str("[recording]\nimage_format = \"gif\"\n", Path::new("s.toml")).unwrap_err();
+        let e = e.to_string();
+        assert!(e.contains("recording.image_format") && e.contains("gif") && e.contains("jpeg"), "{e}");
+        let c = SensorsConfig::from_toml_str("[recording]\nimage_format = \"raw\"\n", Path::new("s.toml")).unwrap();
+        assert_eq!(c.recording.image_format, msgs::ImageFormat::Raw);
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! | --- | --- | --- | --- |
 //! | `/livox/lidar` | sensor_msgs/PointCloud2 (x y z intensity tag line t), full frames | 10 Hz | `lidar` |
 //! | `/imu/data` | sensor_msgs/Imu (no orientation) | 400 Hz | `imu` |
-//! | `/camera/image_raw` | sensor_msgs/Image `rgb8` | 30 Hz | `camera` |
+//! | `/camera/image_raw/compressed` | sensor_msgs/CompressedImage JPEG (or PNG; `/camera/image_raw`, sensor_msgs/Image `rgb8`, with `recording.image_format = "raw"`) | 30 Hz | `camera` |
 //! | `/camera/camera_info` | sensor_msgs/CameraInfo `plumb_bob` | 30 Hz | `camera` |
 //! | `/camera/depth` | sensor_msgs/Image `32FC1` metres (when enabled) | 30 Hz | `camera` |
 //! | `/joint_states` | sensor_msgs/JointState (18 joints, position + velocity) | 100 Hz | |
@@ -23,6 +23,8 @@ use std::io::{Seek, Write};
 use std::sync::mpsc;
 
 use kinematics::{Joint, RobotModel};
+use msgs::Codec;
+use msgs::ImageEncoding::Rgb8;
 use msgs::convert::odometry;
 use msgs::ros::tf2_msgs;
 use msgs::{
@@ -71,6 +73,17 @@ fn enc<M: RosMessage>(m: &M) -> Result<Vec<u8>, SensorError> {
     m.to_cdr().map_err(|source| SensorError::Msgs(MsgsError::Cdr { type_name: M::NAME, source }))
 }
 
+/// The colour image's CDR payload, compressed with `codec` (`None`: raw). Not generic and not inlined, so the
+/// encoder is compiled here (optimised even in a debug build), not in the caller of the generic [`record`]:
+/// unoptimised, JPEG takes ≈50 ms a 640×480 frame.
+#[inline(never)]
+fn image_payload(img: &Image, codec: Option<Codec>) -> Result<Vec<u8>, SensorError> {
+    match codec {
+        Some(c) => enc(&img.to_ros_compressed(c)?),
+        None => enc(&img.to_ros()),
+    }
+}
+
 fn ns_at(i: u64, rate_hz: f64) -> i64 {
     (i as f64 * 1e9 / rate_hz).round() as i64
 }
@@ -105,7 +118,11 @@ pub fn record<W: Write + Seek + Send>(
     let mut w = McapWriter::new(out)?;
     let ch_lidar = w.add(topics::LIDAR)?.channel_id();
     let ch_imu = w.add(topics::IMU)?.channel_id();
-    let ch_image = w.add(topics::CAMERA_IMAGE)?.channel_id();
+    let codec = cfg.recording.image_format.codec(cfg.recording.jpeg_quality);
+    let (image_topic, ch_image) = match codec {
+        Some(_) => (topics::CAMERA_IMAGE_COMPRESSED.name, w.add(topics::CAMERA_IMAGE_COMPRESSED)?.channel_id()),
+        None => (topics::CAMERA_IMAGE.name, w.add(topics::CAMERA_IMAGE)?.channel_id()),
+    };
     let ch_info = w.add(topics::CAMERA_INFO)?.channel_id();
     let ch_depth = if with_depth { Some(w.add(topics::CAMERA_DEPTH)?.channel_id()) } else { None };
     let ch_joints = w.add(topics::JOINT_STATES)?.channel_id();
@@ -184,11 +201,16 @@ pub fn record<W: Write + Seek + Send>(
                                 let q = motion.joints(t);
                                 let t_wc =
                                     motion.t_world_base(t) * model.t_base_camera(q[Joint::HeadPan], q[Joint::HeadTilt]);
-                                (ns, camera.render(&scene, world, &t_wc, j, opts.seed, with_depth))
+                                let frame = camera.render(&scene, world, &t_wc, j, opts.seed, with_depth);
+                                // Compressed here, beside the LiDAR scan, rather than on the writer's thread.
+                                let (cw, chh) = (cfg.camera.width, cfg.camera.height);
+                                let img = Image::new(start.add_nanos(ns), frames::CAMERA, cw, chh, Rgb8, frame.rgb)?;
+                                Ok((ns, image_payload(&img, codec)?, frame.depth))
                             })
-                            .collect::<Vec<_>>()
+                            .collect::<Result<Vec<_>, SensorError>>()
                     },
                 );
+                let renders = renders?;
 
                 while ns_at(i_imu, cfg.imu.rate_hz) < t1_ns {
                     let ns = ns_at(i_imu, cfg.imu.rate_hz);
@@ -249,14 +271,13 @@ pub fn record<W: Write + Seek + Send>(
                     i_joint += 1;
                 }
 
-                for (ns, frame) in renders {
+                for (ns, image, depth) in renders {
                     let stamp = start.add_nanos(ns);
                     let (cw, chh) = (cfg.camera.width, cfg.camera.height);
-                    let img = Image::new(stamp, frames::CAMERA, cw, chh, msgs::ImageEncoding::Rgb8, frame.rgb)?;
-                    push(&mut batch, topics::CAMERA_IMAGE.name, ch_image, ns, enc(&img.to_ros())?);
+                    push(&mut batch, image_topic, ch_image, ns, image);
                     let info = camera.intrinsics().to_camera_info(stamp, frames::CAMERA);
                     push(&mut batch, topics::CAMERA_INFO.name, ch_info, ns, enc(&info)?);
-                    if let (Some(ch), Some(depth)) = (ch_depth, frame.depth) {
+                    if let (Some(ch), Some(depth)) = (ch_depth, depth) {
                         let d = Image::from_depth_m(stamp, frames::CAMERA, cw, chh, &depth);
                         push(&mut batch, topics::CAMERA_DEPTH.name, ch, ns, enc(&d.to_ros())?);
                     }

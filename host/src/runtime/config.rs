@@ -210,6 +210,10 @@ pub struct LogConfig {
     pub flush_interval_s: f64,
     /// Per-module timing goes to the log this often (simulated or robot time) [s].
     pub timing_interval_s: f64,
+    /// Camera images as `jpeg` or `png` on `/camera/image_raw/compressed`, or `raw` on `/camera/image_raw`.
+    pub image_format: msgs::ImageFormat,
+    /// 1..=100.
+    pub jpeg_quality: u8,
 }
 
 impl Default for ControlConfig {
@@ -421,7 +425,13 @@ impl Default for RosConfig {
 
 impl Default for LogConfig {
     fn default() -> Self {
-        LogConfig { chunk_kib: 256, flush_interval_s: 0.5, timing_interval_s: 1.0 }
+        LogConfig {
+            chunk_kib: 256,
+            flush_interval_s: 0.5,
+            timing_interval_s: 1.0,
+            image_format: msgs::ImageFormat::Jpeg,
+            jpeg_quality: 90,
+        }
     }
 }
 
@@ -611,6 +621,9 @@ impl RuntimeConfig {
         if !(1..=65536).contains(&g.chunk_kib) {
             bail!("host config key `log.chunk_kib` = {}: must be 1..=65536", g.chunk_kib);
         }
+        if !(1..=100).contains(&g.jpeg_quality) {
+            bail!("host config key `log.jpeg_quality` = {}: must be 1..=100", g.jpeg_quality);
+        }
         check(
             "log.flush_interval_s",
             g.flush_interval_s,
@@ -653,6 +666,11 @@ mod tests {
         let bad = DEFAULT_HOST_TOML.replace("[calib.online]", "[calib.online]\nevry = 2");
         let e = RuntimeConfig::from_toml_str(&bad).unwrap_err().to_string();
         assert!(e.contains("calib.online") && e.contains("evry"), "{e}");
+        let bad = DEFAULT_HOST_TOML.replace("image_format = \"jpeg\"", "image_format = \"webp\"");
+        let e = RuntimeConfig::from_toml_str(&bad).unwrap_err().to_string();
+        assert!(e.contains("`log.image_format`") && e.contains("webp") && e.contains("png"), "{e}");
+        let bad = DEFAULT_HOST_TOML.replace("jpeg_quality = 90", "jpeg_quality = 0");
+        assert!(RuntimeConfig::from_toml_str(&bad).unwrap_err().to_string().contains("log.jpeg_quality"));
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //! `<name>.part` in small zstd chunks, each written out when it closes and at least every `log.flush_interval_s`,
 //! so a process killed at any moment leaves a file readable up to its last closed chunk; a run that ends normally
 //! writes the summary and renames the file to its name. The config and calibration in use go in as attachments and
-//! metadata at the start. Every topic of [`msgs::topics`] is declared, with its registry type and QoS.
+//! metadata at the start. Every topic of [`msgs::topics`] is declared, with its registry type and QoS. Camera
+//! images are compressed on the log thread (`log.image_format`: JPEG by default, on `/camera/image_raw/compressed`).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -14,11 +15,19 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use crossbeam_channel::{Receiver, Sender, bounded};
-use msgs::{McapWriter, RosMessage, Stamp, TopicDef, topics};
+use msgs::{Codec, Image, McapWriter, RosMessage, Stamp, TopicDef, topics};
 
 enum Item {
-    Msg { topic: &'static str, stamp: Stamp, payload: Vec<u8> },
-    Finish { metadata: BTreeMap<String, String> },
+    Msg {
+        topic: &'static str,
+        stamp: Stamp,
+        payload: Vec<u8>,
+    },
+    /// With the sender's count of queued images, decremented once written.
+    Image(Box<Image>, std::sync::Arc<std::sync::atomic::AtomicUsize>),
+    Finish {
+        metadata: BTreeMap<String, String>,
+    },
 }
 
 /// Sends messages to the log thread (cheap to clone; never blocks the sender: a full queue drops and counts).
@@ -28,28 +37,57 @@ pub struct LogSender {
     /// Wait for room instead of dropping (simulation: a complete log matters more than the loop's pace).
     pub blocking: bool,
     dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// Images queued and not yet written: compressing them is the slow part, so their backlog is bounded.
+    images_queued: std::sync::Arc<std::sync::atomic::AtomicUsize>,
 }
+
+/// At most this many images wait for the log thread (≈1 MB each raw); more are dropped and counted.
+const MAX_QUEUED_IMAGES: usize = 8;
 
 impl LogSender {
     /// A sender that logs nothing (no `--log`).
     pub fn none() -> LogSender {
-        LogSender { tx: None, blocking: false, dropped: Default::default() }
+        LogSender { tx: None, blocking: false, dropped: Default::default(), images_queued: Default::default() }
     }
 
     /// Queues `msg` on the registry's `topic` (the type is checked at compile time).
     pub fn write<M: RosMessage>(&self, topic: TopicDef<M>, stamp: Stamp, msg: &M) {
         let topic = topic.name;
-        let Some(tx) = &self.tx else { return };
+        if self.tx.is_none() {
+            return;
+        }
         match msg.to_cdr() {
             Ok(payload) => {
-                let item = Item::Msg { topic, stamp, payload };
-                let sent = if self.blocking { tx.send(item).is_ok() } else { tx.try_send(item).is_ok() };
-                if !sent {
-                    self.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                }
+                self.send(Item::Msg { topic, stamp, payload });
             }
             Err(e) => tracing::warn!("log: {topic}: cannot encode: {e}"),
         }
+    }
+
+    /// Queues a camera image, written in the log's image format.
+    pub fn write_image(&self, image: &Image) {
+        use std::sync::atomic::Ordering::Relaxed;
+        if self.tx.is_none() {
+            return;
+        }
+        if !self.blocking && self.images_queued.load(Relaxed) >= MAX_QUEUED_IMAGES {
+            self.dropped.fetch_add(1, Relaxed);
+            return;
+        }
+        self.images_queued.fetch_add(1, Relaxed);
+        if !self.send(Item::Image(Box::new(image.clone()), self.images_queued.clone())) {
+            self.images_queued.fetch_sub(1, Relaxed);
+        }
+    }
+
+    /// Whether `item` was queued (a full queue drops and counts it).
+    fn send(&self, item: Item) -> bool {
+        let Some(tx) = &self.tx else { return false };
+        let sent = if self.blocking { tx.send(item).is_ok() } else { tx.try_send(item).is_ok() };
+        if !sent {
+            self.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        sent
     }
 
     /// Messages lost because the log thread fell behind.
@@ -69,11 +107,13 @@ pub struct Logger {
 pub type Attachment = (String, String, Vec<u8>);
 
 impl Logger {
-    /// Starts writing `path` (as `path.part` until [`Logger::finish`]).
+    /// Starts writing `path` (as `path.part` until [`Logger::finish`]); camera images compressed with `images`
+    /// (`None`: raw).
     pub fn start(
         path: &Path,
         chunk_bytes: u64,
         flush_every: Duration,
+        images: Option<Codec>,
         attachments: Vec<Attachment>,
         metadata: BTreeMap<String, BTreeMap<String, String>>,
     ) -> Result<Logger> {
@@ -98,9 +138,14 @@ impl Logger {
         let final_path = path.to_path_buf();
         let thread = std::thread::Builder::new()
             .name("log".into())
-            .spawn(move || run(w, ids, rx, flush_every, &part, &final_path))
+            .spawn(move || run(w, ids, images, rx, flush_every, &part, &final_path))
             .context("starting the log thread")?;
-        let sender = LogSender { tx: Some(tx.clone()), blocking: false, dropped: Default::default() };
+        let sender = LogSender {
+            tx: Some(tx.clone()),
+            blocking: false,
+            dropped: Default::default(),
+            images_queued: Default::default(),
+        };
         Ok(Logger { tx, thread: Some(thread), sender })
     }
 
@@ -127,9 +172,22 @@ pub fn part_path(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// The image's topic and payload in the log's format.
+fn image_payload(image: &Image, codec: Option<Codec>) -> Result<(&'static str, Vec<u8>), String> {
+    let (topic, payload) = match codec {
+        Some(c) => {
+            let m = image.to_ros_compressed(c).map_err(|e| e.to_string())?;
+            (topics::CAMERA_IMAGE_COMPRESSED.name, m.to_cdr())
+        }
+        None => (topics::CAMERA_IMAGE.name, image.to_ros().to_cdr()),
+    };
+    Ok((topic, payload.map_err(|e| e.to_string())?))
+}
+
 fn run(
     mut w: McapWriter<File>,
     ids: HashMap<&'static str, u16>,
+    images: Option<Codec>,
     rx: Receiver<Item>,
     flush_every: Duration,
     part: &Path,
@@ -157,6 +215,20 @@ fn run(
                     pending = true;
                 }
             }
+            Some(Item::Image(image, queued)) => {
+                let encoded = image_payload(&image, images);
+                queued.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+                match encoded {
+                    Ok((topic, payload)) => {
+                        if let Some(&id) = ids.get(topic) {
+                            w.write_cdr(id, image.stamp, image.stamp, &payload)?;
+                            written += 1;
+                            pending = true;
+                        }
+                    }
+                    Err(e) => tracing::warn!("log: camera image at {}: cannot encode: {e}", image.stamp),
+                }
+            }
             Some(Item::Finish { metadata }) => {
                 w.write_metadata("run_summary", metadata)?;
                 w.finish()?;
@@ -170,6 +242,34 @@ fn run(
             w.flush()?;
             pending = false;
             last_flush = Instant::now();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn camera_images_go_to_the_topic_of_the_format() {
+        let dir = tempfile::tempdir().unwrap();
+        let img = Image::new(Stamp(1_000), "camera", 16, 8, msgs::ImageEncoding::Rgb8, vec![90; 384]).unwrap();
+        let jpeg = Some(Codec::Jpeg { quality: 90 });
+        for (codec, topic) in [(jpeg, topics::CAMERA_IMAGE_COMPRESSED.name), (None, topics::CAMERA_IMAGE.name)] {
+            let path = dir.path().join("run.mcap");
+            let log =
+                Logger::start(&path, 1 << 16, Duration::from_millis(100), codec, Vec::new(), BTreeMap::new()).unwrap();
+            let mut s = log.sender();
+            s.blocking = true;
+            for _ in 0..3 {
+                s.write_image(&img);
+            }
+            assert_eq!(log.finish(BTreeMap::new()).unwrap(), 3);
+            let rec = msgs::Recording::open(&path).unwrap();
+            assert_eq!(rec.colour_topic(), Some(topic));
+            let back: Vec<Image> = rec.colour_images().unwrap().collect::<Result<_, _>>().unwrap();
+            assert_eq!(back.len(), 3);
+            assert!(back[0].data.iter().all(|&v| v.abs_diff(90) <= 2), "{:?}", &back[0].data[..6]);
         }
     }
 }

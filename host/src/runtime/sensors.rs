@@ -359,6 +359,8 @@ pub struct BagSensors {
     path: PathBuf,
     reader: Option<Messages>,
     lidar_topic: &'static str,
+    /// The colour images' topic, compressed or raw.
+    image_topic: &'static str,
     /// Run time = recording time + offset; fixed at the first tick.
     offset_ns: Option<i64>,
     /// Recording time of the first message used (`start_s` into the recording).
@@ -414,12 +416,15 @@ impl BagSensors {
                 bail!("--sensors-from {}: {} is {found:?}, expected {want}", path.display(), t.name);
             }
         }
-        let (image, info) = (topics::CAMERA_IMAGE.name, topics::CAMERA_INFO.name);
+        // The colour images compressed or raw, whichever the recording has.
+        let image = rec.colour_topic().unwrap_or(topics::CAMERA_IMAGE.name);
+        let info = topics::CAMERA_INFO.name;
         if camera && (count(image) == 0 || count(info) == 0) {
             bail!(
-                "--sensors-from {}: the camera is asked for (gs.enabled) but there is no {image} with {info} \
+                "--sensors-from {}: the camera is asked for (gs.enabled) but there is no {} with {info} \
                  (topics: {})",
                 path.display(),
+                topics::CAMERA_COLOUR.join(" or "),
                 topics()
             );
         }
@@ -433,6 +438,7 @@ impl BagSensors {
             path: path.to_path_buf(),
             reader: Some(reader),
             lidar_topic,
+            image_topic: image,
             offset_ns: None,
             from: rec.start().add_secs(start_s),
             read_ahead_ns: 500_000_000,
@@ -536,12 +542,8 @@ impl BagSensors {
                     self.head = (p, t);
                 }
                 None
-            } else if self.camera && m.topic == topics::CAMERA_IMAGE.name {
-                let shot = m
-                    .decode::<sensor_msgs::Image>()
-                    .map_err(|e| e.to_string())
-                    .and_then(|i| Image::from_ros(&i).map_err(|e| e.to_string()));
-                match shot {
+            } else if self.camera && topics::is_camera_colour(&m.topic) {
+                match m.decode_image() {
                     Ok(mut image) => {
                         image.stamp = image.stamp.add_nanos(offset);
                         if self.intrinsics.is_none() {
@@ -552,8 +554,9 @@ impl BagSensors {
                             self.place(image, m.sequence)
                         }
                     }
+                    // The error names the topic and the message.
                     Err(e) => {
-                        self.bad_message(format!("{} #{}: {e}", m.topic, m.sequence));
+                        self.bad_message(e.to_string());
                         None
                     }
                 }
@@ -579,11 +582,7 @@ impl BagSensors {
         if image.width != k.width || image.height != k.height {
             let why = format!(
                 "{} #{sequence}: {}×{} but the camera_info says {}×{}",
-                topics::CAMERA_IMAGE.name,
-                image.width,
-                image.height,
-                k.width,
-                k.height
+                self.image_topic, image.width, image.height, k.width, k.height
             );
             self.bad_message(why);
             return None;

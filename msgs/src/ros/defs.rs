@@ -40,6 +40,7 @@ pub(super) const DEFINITIONS: &[(&str, &str)] = &[
         "std_msgs/Header header\n\nuint32 height\nuint32 width\n\nstring encoding\n\nuint8 is_bigendian\n\
          uint32 step\n\nuint8[] data\n",
     ),
+    ("sensor_msgs/CompressedImage", "std_msgs/Header header\n\nstring format\n\nuint8[] data\n"),
     (
         "sensor_msgs/RegionOfInterest",
         "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\n\nbool do_rectify\n",

@@ -359,6 +359,17 @@ pub mod sensor_msgs {
     }
     ros_message!(Image, "sensor_msgs/msg/Image");
 
+    /// `sensor_msgs/msg/CompressedImage`: `format` as image_transport writes it, `"rgb8; jpeg compressed bgr8"`
+    /// (the source encoding, then the codec); `data` the whole JPEG or PNG file.
+    #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+    pub struct CompressedImage {
+        pub header: std_msgs::Header,
+        pub format: String,
+        #[serde(with = "crate::cdr::bytes")]
+        pub data: Vec<u8>,
+    }
+    ros_message!(CompressedImage, "sensor_msgs/msg/CompressedImage");
+
     /// `sensor_msgs/msg/RegionOfInterest`.
     #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
     pub struct RegionOfInterest {
@@ -453,6 +464,7 @@ mod tests {
         for name in [
             sensor_msgs::PointCloud2::NAME,
             sensor_msgs::Image::NAME,
+            sensor_msgs::CompressedImage::NAME,
             sensor_msgs::CameraInfo::NAME,
             sensor_msgs::Imu::NAME,
             sensor_msgs::JointState::NAME,
