@@ -12,6 +12,8 @@ use kinematics::JointVector;
 use msgs::Stamp;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
+mod plots;
+
 struct Standing(Isometry3<f64>);
 impl MotionSource for Standing {
     fn t_world_base(&self, _t: f64) -> Isometry3<f64> {
@@ -139,8 +141,8 @@ fn calibrates_a_synthetic_scene_and_writes_yaml_json_and_overlay() {
         (t.translation.vector - f.truth.translation.vector).norm(),
     );
     assert!(er < 0.05 && et < 0.005, "{er}° {et} m from the truth");
-    let pic = image::open(&ov).expect("overlay is a PNG");
-    assert_eq!(pic.width(), 2 * 640);
+    // Two 640×480 halves drawn at 760 px wide with their axes, and the colour bar.
+    plots::check_png(&ov, (1830, 759));
 }
 
 fn assert_refused(args: &[&str], want: &str) {

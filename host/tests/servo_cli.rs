@@ -4,6 +4,8 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 
+mod plots;
+
 fn humanoid() -> Command {
     Command::new(env!("CARGO_BIN_EXE_humanoid"))
 }
@@ -115,6 +117,9 @@ fn bad_input_gets_a_clear_error_and_moves_nothing() {
 
 #[test]
 fn bench_prints_the_cycle_figures() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let plot = dir.path().join("bench.png");
+    let plot_s = plot.to_string_lossy().into_owned();
     let (ok, out, err) = run(&[
         "servo",
         "bench",
@@ -127,6 +132,8 @@ fn bench_prints_the_cycle_figures() {
         "60",
         "--no-pacing",
         "--json",
+        "--plot",
+        &plot_s,
     ]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
@@ -136,4 +143,6 @@ fn bench_prints_the_cycle_figures() {
     // 62 + 26 + 18 * 12 bytes at 1 Mbaud, no return delay.
     assert!((v["wire_ms"].as_f64().unwrap() - 3.04).abs() < 1e-9);
     assert_eq!(v["errors"], 0);
+    // The cycle-time histogram with the wire time.
+    plots::check_png(&plot, (1200, 720));
 }

@@ -10,6 +10,8 @@ use msgs::convert::{pose_from_ros, stamp_of};
 use msgs::ros::nav_msgs;
 use msgs::{Recording, topics};
 
+mod plots;
+
 #[test]
 fn map_writes_ply_heldout_pngs_and_json() {
     let root = humanoid_tests::workspace_root();
@@ -81,11 +83,19 @@ fn map_writes_ply_heldout_pngs_and_json() {
     // config/gs.toml's `densify_stride = 0` picks the stride by resolution: 1 below 640 wide.
     assert_eq!(j["densify_stride"], 1, "{j}");
 
-    let pngs: Vec<_> = std::fs::read_dir(out.join("heldout")).expect("heldout dir").flatten().collect();
-    assert_eq!(pngs.len(), 2);
-    for p in &pngs {
-        let name = p.file_name().into_string().expect("utf8");
-        assert!(name.strip_suffix(".png").is_some_and(|s| s.parse::<i64>().is_ok()), "{name}");
+    // Per held-out frame: its render `<stamp>.png` and the comparison `compare_<stamp>.png` beside it.
+    let names: Vec<String> = std::fs::read_dir(out.join("heldout"))
+        .expect("heldout dir")
+        .flatten()
+        .map(|p| p.file_name().into_string().expect("utf8"))
+        .collect();
+    assert_eq!(names.len(), 4, "{names:?}");
+    let stamps: Vec<&str> =
+        names.iter().filter_map(|n| n.strip_suffix(".png")).filter(|s| s.parse::<i64>().is_ok()).collect();
+    assert_eq!(stamps.len(), 2, "{names:?}");
+    for s in stamps {
+        // Three 320×240 images drawn 560 px wide with their axes, and the colour bar.
+        plots::check_png(&out.join("heldout").join(format!("compare_{s}.png")), (2070, 565));
     }
     let ply = std::fs::read(out.join("map.ply")).expect("map.ply");
     let header = String::from_utf8_lossy(&ply[..ply.len().min(600)]).to_string();

@@ -1,6 +1,7 @@
 //! `humanoid slam odom` on a short simulated recording (LiDAR + IMU + truth, no camera): writes a TUM trajectory
 //! with one pose per LiDAR frame after the initialization, a JSON summary with timing, ATE/RPE and the skipped
-//! frames with their reasons, and an MCAP log with `/odom` and `/tf` that reads back.
+//! frames with their reasons, and an MCAP log with `/odom` and `/tf` that reads back; `--plot` draws the trajectory
+//! against the truth, and alone (with a note) from a recording without one.
 
 use std::process::Command;
 
@@ -8,6 +9,8 @@ use hil_sim::sensors::{ScriptedMotion, SensorsConfig, World, generate_lidar_imu,
 use kinematics::RobotModel;
 use msgs::ros::{nav_msgs, tf2_msgs};
 use msgs::{Recording, frames, topics};
+
+mod plots;
 
 #[test]
 fn odom_writes_tum_json_and_log() {
@@ -24,7 +27,7 @@ fn odom_writes_tum_json_and_log() {
     let file = std::io::BufWriter::new(std::fs::File::create(&bag).expect("create"));
     write_lidar_imu_mcap(&run, 100_000_000, Some(&motion), file).expect("write bag");
 
-    let (out, log) = (dir.path().join("traj.tum"), dir.path().join("odom.mcap"));
+    let (out, log, plot) = (dir.path().join("traj.tum"), dir.path().join("odom.mcap"), dir.path().join("traj.png"));
     let res = Command::new(env!("CARGO_BIN_EXE_humanoid"))
         .current_dir(&root)
         .args(["slam", "odom", "--json", "--bag"])
@@ -33,6 +36,8 @@ fn odom_writes_tum_json_and_log() {
         .arg(&out)
         .arg("--mcap")
         .arg(&log)
+        .arg("--plot")
+        .arg(&plot)
         .output()
         .expect("runs");
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
@@ -78,4 +83,26 @@ fn odom_writes_tum_json_and_log() {
         .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
         .collect();
     assert!(left.is_empty(), "{left:?}");
+    plots::check_png(&plot, (1700, 760));
+
+    // The same frames without the truth: the trajectory alone.
+    let bare = dir.path().join("no_truth.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&bare).expect("create"));
+    run.truth = msgs::Trajectory::new(frames::WORLD, frames::BASE);
+    write_lidar_imu_mcap(&run, 100_000_000, None, file).expect("write bag");
+    let alone = dir.path().join("traj_no_truth.png");
+    let res = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .current_dir(&root)
+        .args(["slam", "odom", "--json", "--bag"])
+        .arg(&bare)
+        .arg("--out")
+        .arg(dir.path().join("bare.tum"))
+        .arg("--plot")
+        .arg(&alone)
+        .output()
+        .expect("runs");
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&res.stdout).expect("one JSON object");
+    assert!(j.get("ate_rmse_m").is_none(), "{j}");
+    plots::check_png(&alone, (1100, 760));
 }

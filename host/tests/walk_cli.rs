@@ -3,6 +3,14 @@
 
 use std::process::Command;
 
+mod plots;
+
+/// The walk picture: 1600 px wide, its height following the top view's aspect.
+fn check_walk_png(path: &std::path::Path) {
+    let img = plots::check_png(path, (1600, 0));
+    assert!((1100..=1700).contains(&img.height()), "{}: height {}", path.display(), img.height());
+}
+
 fn run(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_humanoid")).args(args).output().expect("humanoid runs");
     (
@@ -15,11 +23,12 @@ fn run(args: &[&str]) -> (bool, String, String) {
 #[test]
 fn walks_the_simulated_robot_and_prints_a_summary() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let mcap = dir.path().join("run.mcap");
-    let mcap_s = mcap.to_string_lossy().into_owned();
-    let (ok, out, err) =
-        run(&["walk", "--sim", "--steps", "2", "--crouch-time", "1", "--json", "--mcap", mcap_s.as_str()]);
+    let (mcap, plot) = (dir.path().join("run.mcap"), dir.path().join("walk_kinematic.png"));
+    let (mcap_s, plot_s) = (mcap.to_string_lossy().into_owned(), plot.to_string_lossy().into_owned());
+    let args = ["walk", "--sim", "--steps", "2", "--crouch-time", "1", "--json", "--mcap", &mcap_s, "--plot", &plot_s];
+    let (ok, out, err) = run(&args);
     assert!(ok, "stdout {out}\nstderr {err}");
+    check_walk_png(&plot);
     let v: serde_json::Value = serde_json::from_str(out.trim()).expect("one JSON object");
     for key in ["steps", "duration_s", "zmp_rms_mm", "min_zmp_margin_mm", "max_joint_speed_ratio", "tracking_rms_rad"] {
         assert!(v[key].is_number(), "{key} in {v}");
@@ -61,11 +70,8 @@ fn walk_has_the_runtime_safety_checks() {
         // The log closed cleanly, with the trip in it.
         let rec = msgs::Recording::open(&mcap).expect("the walk's log");
         assert!(rec.is_complete());
-        let events: Vec<String> = rec
-            .messages_on(&["/runtime/events"])
-            .unwrap()
-            .map(|m| m.decode::<msgs::ros::std_msgs::String>().unwrap().data)
-            .collect();
+        let events: Vec<String> =
+            rec.decoded(msgs::topics::RUNTIME_EVENTS).unwrap().map(|m| m.unwrap().1.data).collect();
         assert!(events.iter().any(|e| e.contains("safety_trip")), "{extra:?}: {events:?}");
     }
 }
@@ -222,7 +228,7 @@ fn physics_walk_of_twenty_steps_covers_the_distance_without_falling() {
     for topic in ["/joint_states", "/joint_targets", "/gait/com", "/tf", "/imu/data", "/ground_truth/odom"] {
         assert!(summary.topic(topic).is_some(), "{topic} missing");
     }
-    assert!(plot.exists());
+    check_walk_png(&plot);
 }
 
 /// The humanoid paper's own gait (sinusoidal feet, ZMP ≈ COM projection, sinusoidal sway) on the physics, reported the
@@ -270,7 +276,12 @@ fn physics_walk_gyro_feedback_keeps_nearby_gaits_up() {
 /// summary says so.
 #[test]
 fn physics_walk_of_a_bad_gait_falls_and_says_so() {
-    let (v, err) = physics_walk(&["--config", concat!(env!("CARGO_MANIFEST_DIR"), "/../config/gait_bad.toml")]);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let plot = dir.path().join("walk_fall.png");
+    let bad = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/gait_bad.toml");
+    let (v, err) = physics_walk(&["--config", bad, "--plot", &plot.to_string_lossy()]);
+    // The picture is drawn for a walk that fell too (its fall marked).
+    check_walk_png(&plot);
     assert_eq!(v["fell"], true, "{v}");
     assert!(v["fell_at_s"].is_number(), "{v}");
     assert!(f(&v, "peak_tilt_deg") > 30.0 || v["stopped_early"] == true, "{v}");

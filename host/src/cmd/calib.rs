@@ -26,7 +26,8 @@ pub struct LidarCameraArgs {
     #[arg(long, conflicts_with = "bag", required_unless_present = "bag")]
     cloud: Option<PathBuf>,
     /// An MCAP recording (a cut one is read up to its damage): full LiDAR frames (/livox/lidar, an older
-    /// recording's /lidar/points; the first --frames, static sensor), /camera/image_raw, /camera/camera_info.
+    /// recording's /lidar/points; the first --frames, static sensor), /camera/image_raw/compressed (or raw),
+    /// /camera/camera_info.
     #[arg(long)]
     bag: Option<PathBuf>,
     /// LiDAR frames to accumulate from --bag (a Mid-70 needs seconds: 20 frames = 2 s).
@@ -59,7 +60,8 @@ pub struct LidarCameraArgs {
     /// Write the result even when the solver did not converge.
     #[arg(long)]
     force: bool,
-    /// Picture of the projected LiDAR edges before (left, red) and after (right, green).
+    /// Picture of the projected LiDAR edges on the image before (left) and after (right), coloured by their
+    /// distance to the nearest image edge.
     #[arg(long)]
     overlay: Option<PathBuf>,
     /// One JSON object on stdout instead of text.
@@ -87,6 +89,9 @@ fn load_config(a: &LidarCameraArgs) -> Result<CalibConfig> {
 
 fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     let cfg = load_config(a)?;
+    if let Some(p) = &a.overlay {
+        crate::plot::check_writable(p).context("--overlay")?;
+    }
     let show = !a.json && std::io::IsTerminal::is_terminal(&std::io::stderr());
     let bar = if show { ProgressBar::new(100) } else { ProgressBar::hidden() };
     bar.set_style(
@@ -107,7 +112,11 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         let image = match &a.image {
             Some(p) => io::read_image(p).context("--image")?,
             None => data.images.iter().min_by_key(|im| (im.stamp.0 - end.0).abs()).cloned().with_context(|| {
-                format!("--bag {}: no {} messages (or give --image)", bag.display(), msgs::topics::CAMERA_IMAGE.name)
+                format!(
+                    "--bag {}: no {} messages (or give --image)",
+                    bag.display(),
+                    msgs::topics::CAMERA_COLOUR.join(" or ")
+                )
             })?,
         };
         let intrinsics = match &a.intrinsics {
@@ -168,10 +177,8 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     }
     if let Some(ov) = &a.overlay {
         let proj = calib::solve::Projector::new(&intrinsics);
-        let pic = calib::overlay::before_after(&image, Some(&edges), &features.edges, &proj, &init, &r.t_camera_lidar);
-        let mut png = Vec::new();
-        pic.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).context("encoding the overlay")?;
-        io::write_atomic(ov, &png).context("--overlay")?;
+        let o = calib::overlay::before_after(&image, &edges, &features.edges, &proj, &init, &r.t_camera_lidar);
+        crate::plot::calib_overlay(ov, &o).context("--overlay")?;
     }
     let comment = format!(
         "humanoid calib lidar-camera: RMSE {:.3} px over {} matched edge points ({} geometric, {} intensity)\n\

@@ -3,6 +3,7 @@
 //! Every value is checked before the port is opened, so an invalid command never moves a servo.
 
 use std::io::Write;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -166,6 +167,9 @@ pub enum ServoCommand {
         no_realtime: bool,
         #[arg(long)]
         json: bool,
+        /// Draw the cycle-time histogram against the theoretical wire time as a PNG.
+        #[arg(long, value_name = "bench.png")]
+        plot: Option<PathBuf>,
     },
     /// Serve a simulated robot on a pseudo-terminal; prints its path as the first line of stdout.
     Sim {
@@ -264,7 +268,10 @@ fn open_vendor(port: &str, baud: u32, cfg: &BusConfig) -> Result<Box<dyn ServoBu
 
 #[cfg(not(feature = "vendor-sdk"))]
 fn open_vendor(_port: &str, _baud: u32, _cfg: &BusConfig) -> Result<Box<dyn ServoBus>> {
-    bail!("--backend vendor: this build has no vendor SDK bridge (build host with feature `vendor-sdk`)")
+    bail!(
+        "--backend vendor: this build has no vendor SDK bridge (it is opt-in: `cargo build --release -p host --features \
+         vendor-sdk`, which links libpython)"
+    )
 }
 
 /// Opens the bus the flags name.
@@ -301,8 +308,10 @@ pub fn run(a: &ServoArgs) -> Result<()> {
             print_registers();
             Ok(())
         }
-        ServoCommand::Bench { servos, cycles, no_pacing, no_realtime, json } => {
-            bench(&a.conn, *servos, *cycles, !*no_pacing, !*no_realtime, *json)
+        ServoCommand::Bench { servos, cycles, no_pacing, no_realtime, json, plot } => {
+            let opts =
+                BenchOptions { pacing: !*no_pacing, realtime: !*no_realtime, json: *json, plot: plot.as_deref() };
+            bench(&a.conn, *servos, *cycles, &opts)
         }
         ServoCommand::Sim { pty: _, servos, no_pacing, fault, duration } => {
             sim_serve(&a.conn, *servos, !*no_pacing, fault, *duration)
@@ -767,7 +776,16 @@ pub fn cycle_wire_time(n: usize, len: usize, baud: u32, return_delay: Duration) 
     servo_ctl::wire_time(bytes, baud) + return_delay * n as u32
 }
 
-fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, realtime: bool, json: bool) -> Result<()> {
+/// `servo bench`'s switches.
+struct BenchOptions<'a> {
+    pacing: bool,
+    realtime: bool,
+    json: bool,
+    plot: Option<&'a std::path::Path>,
+}
+
+fn bench(c: &Connection, servos: u8, cycles: u32, o: &BenchOptions) -> Result<()> {
+    let (pacing, realtime, json) = (o.pacing, o.realtime, o.json);
     if servos == 0 || servos > 18 {
         bail!("--servos {servos}: the cycle's SYNC_WRITE fits 1..=18 servos");
     }
@@ -776,6 +794,9 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, realtime: bool, 
     }
     if table::baud_code(c.baud).is_none() {
         bail!("--baud {}: {}", c.baud, ServoError::BadBaud(c.baud));
+    }
+    if let Some(p) = o.plot {
+        crate::plot::check_writable(p).context("--plot")?;
     }
     let mut cfg = bus_config(c)?;
     // Without pacing the simulator answers faster than any wire: don't take that for late replies.
@@ -867,6 +888,19 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, realtime: bool, 
         "twin_late_own_replies": twin.late_own_bursts,
         "twin_max_held_us": twin.max_held_us,
     });
+    if let Some(p) = o.plot {
+        let title = format!(
+            "servo bench: {cycles} cycles, {servos} servos at {}{}, median {median:.2} ms",
+            if c.baud.is_multiple_of(1_000_000) {
+                format!("{} Mbaud", c.baud / 1_000_000)
+            } else {
+                format!("{} baud", c.baud)
+            },
+            if pacing { "" } else { " (no wire pacing)" }
+        );
+        bench_plot(p, &title, &times, wire, median).with_context(|| format!("--plot {}", p.display()))?;
+        eprintln!("plot: {}", p.display());
+    }
     if json {
         println!("{out}");
     } else {
@@ -876,4 +910,72 @@ fn bench(c: &Connection, servos: u8, cycles: u32, pacing: bool, realtime: bool, 
         bail!("{errors} servo read(s) failed during the bench; {}", describe_twin_timing(&twin));
     }
     Ok(())
+}
+
+/// The bench's picture: how the cycle times spread (sorted, ms) against the bytes-on-the-wire time.
+fn bench_plot(path: &std::path::Path, title: &str, sorted_ms: &[f64], wire_ms: f64, median_ms: f64) -> Result<()> {
+    use crate::plot::{self, Mark, colours as c, err};
+    use plotters::prelude::*;
+    let Some(&max) = sorted_ms.last() else { bail!("no cycles to plot") };
+    // The slowest 0.1 % would stretch the axis over empty bins: they are counted in the last bin.
+    let p999 = sorted_ms[((sorted_ms.len() - 1) as f64 * 0.999).round() as usize];
+    let hi = (p999.max(wire_ms) * 1.12).max(1e-3);
+    let bins = 120usize;
+    let width = hi / bins as f64;
+    let mut counts = vec![0u32; bins];
+    for &t in sorted_ms {
+        counts[((t / width) as usize).min(bins - 1)] += 1;
+    }
+    // Log counts: a single late cycle stays visible beside thousands on time.
+    let (bottom, top) = (0.5, f64::from(counts.iter().copied().max().unwrap_or(1)) * 2.0);
+    plot::draw_png(path, (1200, 720), |root| {
+        let body = plot::title(&root.margin(8, 0, 0, 0), title)?;
+        let (legend_area, area) = body.split_vertically(44);
+        let wire_label = format!("wire time {wire_ms:.2} ms (bytes at the baud rate + return delays)");
+        let median_label = format!("median {median_ms:.2} ms");
+        let tail =
+            if max > hi { format!("cycles (the last bin holds those up to {max:.2} ms)") } else { "cycles".into() };
+        plot::legend(
+            &legend_area,
+            &[
+                (Mark::Patch(c::LEFT), &tail),
+                (Mark::Line(c::RED, 3), &wire_label),
+                (Mark::Line(c::DARK, 2), &median_label),
+            ],
+        )?;
+        let mut chart = ChartBuilder::on(&area)
+            .margin(12)
+            .x_label_area_size(55)
+            .y_label_area_size(80)
+            .build_cartesian_2d(0.0..hi, (bottom..top).log_scale())
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .light_line_style(RGBColor(246, 246, 246))
+            .x_desc("cycle time: SYNC_WRITE + SYNC_READ [ms]")
+            .y_desc("cycles per bin (log scale)")
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .axis_desc_style(("sans-serif", plot::AXIS))
+            .label_style(("sans-serif", plot::TICKS))
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(counts.iter().enumerate().filter(|(_, n)| **n > 0).map(|(i, n)| {
+                let x = i as f64 * width;
+                Rectangle::new([(x, bottom), (x + width * 0.9, f64::from(*n))], c::LEFT.filled())
+            }))
+            .map_err(err)?;
+        let font = ("sans-serif", plot::LEGEND).into_font();
+        // Paced, the median sits on the wire time: the labels go at different heights.
+        for (x, colour, width, text, dy) in
+            [(wire_ms, c::RED, 3, "wire", (-44, 6)), (median_ms, c::DARK, 2, "median", (6, 32))]
+        {
+            chart
+                .draw_series([PathElement::new([(x, bottom), (x, top)], ShapeStyle::from(&colour).stroke_width(width))])
+                .map_err(err)?;
+            let label = EmptyElement::at((x, top)) + Text::new(text, dy, font.clone().color(&colour));
+            chart.draw_series([label]).map_err(err)?;
+        }
+        Ok(())
+    })
 }

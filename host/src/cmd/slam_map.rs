@@ -6,7 +6,8 @@
 //! `T_world_camera = T_world_base · T_base_head(q_head) · T_head_camera`. `D_real` is the odometry's local map
 //! (`map_points_near`; with `--poses`, the last second of LiDAR frames put into the world at each point's time)
 //! projected into that camera. An image waits until a LiDAR frame ends after it, so the prior is interpolated, not
-//! extrapolated. Every n-th image is held out (tracked, not mapped) and rendered to `heldout/<stamp_ns>.png`. A cut
+//! extrapolated. Every n-th image is held out (tracked, not mapped) and rendered to `heldout/<stamp_ns>.png`, beside
+//! `heldout/compare_<stamp_ns>.png` (render, real image, error image with its scale, PSNR and SSIM). A cut
 //! recording (a killed run's `.part`) is used up to its damage.
 
 use std::collections::VecDeque;
@@ -21,18 +22,19 @@ use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
 use msgs::{
     CameraIntrinsics, Image, ImuSample, JointStateSample, LidarFrame, Recording, Stamp, Trajectory, frames, topics,
 };
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Point3};
 use serde_json::{Value, json};
 use slam::gs::{Frame, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
 
 #[derive(Debug, clap::Args)]
 pub struct MapArgs {
-    /// The recording (MCAP, ROS 2 profile): /camera/image_raw, /camera/camera_info, full LiDAR frames on
-    /// /livox/lidar (an older recording's /lidar/points), /imu/data, /joint_states, /tf_static (and
+    /// The recording (MCAP, ROS 2 profile): /camera/image_raw/compressed (or raw), /camera/camera_info, full LiDAR
+    /// frames on /livox/lidar (an older recording's /lidar/points), /imu/data, /joint_states, /tf_static (and
     /// /ground_truth/odom, used only to report pose errors).
     #[arg(long)]
     bag: PathBuf,
-    /// Output folder: map.ply, heldout/<stamp_ns>.png, summary.json.
+    /// Output folder: map.ply, heldout/<stamp_ns>.png (the render), heldout/compare_<stamp_ns>.png (render, real
+    /// image and their difference side by side), summary.json.
     #[arg(long)]
     out_dir: PathBuf,
     /// Every n-th camera frame is held out: tracked, never mapped, rendered and scored (0 = none).
@@ -98,6 +100,7 @@ fn scan_bag(rec: &Recording, model: &RobotModel) -> Result<BagInfo> {
     let mut truth = Trajectory::new(frames::WORLD, frames::BASE);
     let wanted = [
         topics::CAMERA_INFO.name,
+        topics::CAMERA_IMAGE_COMPRESSED.name,
         topics::CAMERA_IMAGE.name,
         topics::TF_STATIC.name,
         topics::JOINT_STATES.name,
@@ -110,7 +113,7 @@ fn scan_bag(rec: &Recording, model: &RobotModel) -> Result<BagInfo> {
                 info.intrinsics = CameraIntrinsics::from_camera_info(&ci)?;
                 have_info = true;
             }
-            t if t == topics::CAMERA_IMAGE.name => info.images += 1,
+            t if topics::is_camera_colour(t) => info.images += 1,
             t if t == topics::TF_STATIC.name => {
                 let tf: tf2_msgs::TFMessage = m.decode()?;
                 for t in &tf.transforms {
@@ -160,34 +163,15 @@ fn head_at(head: &[(Stamp, f64, f64)], t: Stamp) -> (f64, f64) {
     }
 }
 
-/// A TUM trajectory (`t x y z qx qy qz qw`, seconds).
+/// A TUM trajectory (`t x y z qx qy qz qw`, seconds) as the prior: `slam::eval::traj` reads it (the one TUM reader).
 fn read_tum(path: &Path) -> Result<Trajectory> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut tr = Trajectory::new(frames::WORLD, frames::BASE);
-    for (n, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let v: Vec<f64> = line
-            .split_whitespace()
-            .map(|s| s.parse::<f64>())
-            .collect::<Result<_, _>>()
-            .with_context(|| format!("{}:{}: not numbers", path.display(), n + 1))?;
-        if v.len() != 8 || v.iter().any(|x| !x.is_finite()) {
-            bail!("{}:{}: expected 8 finite numbers `t x y z qx qy qz qw`", path.display(), n + 1);
-        }
-        let q = Quaternion::new(v[7], v[4], v[5], v[6]);
-        if q.norm() < 1e-6 {
-            bail!("{}:{}: zero quaternion", path.display(), n + 1);
-        }
-        let pose = Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), UnitQuaternion::from_quaternion(q));
-        if !tr.push(Stamp::from_secs_f64(v[0]), pose) {
-            bail!("{}:{}: time does not increase", path.display(), n + 1);
-        }
-    }
-    if tr.len() < 2 {
+    let poses = slam::eval::traj::read_tum(path)?;
+    if poses.len() < 2 {
         bail!("{}: fewer than two poses", path.display());
+    }
+    let mut tr = Trajectory::new(frames::WORLD, frames::BASE);
+    for (t, pose) in poses {
+        tr.push(t, pose);
     }
     Ok(tr)
 }
@@ -229,6 +213,49 @@ fn write_png(path: &Path, w: usize, h: usize, rgb: &[f32]) -> Result<()> {
     img.save_with_format(&tmp, image::ImageFormat::Png).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))?;
     Ok(())
+}
+
+/// One held-out frame's comparison: the render, the real image and their absolute difference (mean over the colour
+/// channels, on a colour scale up to its 99th percentile), with PSNR and SSIM in the title.
+fn compare_png(path: &Path, w: usize, h: usize, e: &slam::gs::HeldoutEval) -> Result<()> {
+    use crate::plot::{self, magnitude_colour};
+    let to_img = |rgb: &[f32]| image::RgbImage::from_raw(w as u32, h as u32, Frame::rgb8(rgb)).context("image size");
+    let (render, real) = (to_img(&e.render)?, to_img(&e.target)?);
+    let diff: Vec<f32> = e
+        .render
+        .chunks_exact(3)
+        .zip(e.target.chunks_exact(3))
+        .map(|(a, b)| (a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f32>() / 3.0).min(1.0))
+        .collect();
+    let mut sorted = diff.clone();
+    sorted.sort_by(f32::total_cmp);
+    let p99 = sorted.get(sorted.len() * 99 / 100).copied().unwrap_or(0.0);
+    // A round top for the scale, at least 0.05 so a near-perfect render does not show its noise as errors.
+    let top = ((f64::from(p99) * 20.0).ceil() / 20.0).max(0.05);
+    let mut err_img = image::RgbImage::new(w as u32, h as u32);
+    for (px, d) in err_img.pixels_mut().zip(&diff) {
+        let c = magnitude_colour(f64::from(*d) / top);
+        *px = image::Rgb([c.0, c.1, c.2]);
+    }
+    let ssim = e.ssim.map_or("n/a".into(), |s| format!("{s:.3}"));
+    let title = format!(
+        "held-out frame, stamp {:.3} s: PSNR {:.2} dB, SSIM {ssim} (render against the real image)",
+        e.stamp_ns as f64 * 1e-9,
+        e.psnr_db
+    );
+    let scale = 560.0 / w as f64;
+    let (pw, ph) = ((w as f64 * scale) as u32 + 80, (h as f64 * scale) as u32 + 95);
+    let bar_w = 150;
+    plot::draw_png(path, (3 * pw + bar_w, ph + 50), |root| {
+        let body = plot::title(&root.margin(8, 0, 0, 0), &title)?;
+        let (a, rest) = body.split_horizontally(pw);
+        let (b, rest) = rest.split_horizontally(pw);
+        let (c, bar) = rest.split_horizontally(pw);
+        plot::image_chart(&a, "render from the map", &render)?;
+        plot::image_chart(&b, "real image", &real)?;
+        plot::image_chart(&c, "|render − real| (0..1, mean of R, G, B)", &err_img)?;
+        plot::colour_bar(&bar.margin(40, 40, 10, 10), "|difference|", (0.0, top), &magnitude_colour)
+    })
 }
 
 fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
@@ -340,7 +367,8 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar,
 
     // Full frames: /livox/lidar, else an older recording's /lidar/points.
     let lidar_topic = bag.rec.full_lidar_topic().unwrap_or(topics::LIDAR).name;
-    let (imu, image) = (topics::IMU.name, topics::CAMERA_IMAGE.name);
+    // The colour images compressed (sim record's and the log's default) or raw.
+    let (imu, image) = (topics::IMU.name, bag.rec.colour_topic().unwrap_or(topics::CAMERA_IMAGE.name));
     let t_start = Instant::now();
     for m in bag.rec.messages_on(&[imu, lidar_topic, image])?.quiet() {
         if acc.frames >= max_frames {
@@ -392,7 +420,7 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar,
                     process(&img, &prior, &odom, &mut acc)?;
                 }
             }
-            t if t == image => pending.push_back(Image::from_ros(&m.decode::<sensor_msgs::Image>()?)?),
+            t if t == image => pending.push_back(m.decode_image()?),
             _ => {}
         }
     }
@@ -410,6 +438,9 @@ fn run_variant(a: &MapArgs, variant: Variant, out_dir: &Path, bar: &ProgressBar,
         acc.psnr.push(e.psnr_db);
         acc.ssim.extend(e.ssim);
         write_png(&heldout_dir.join(format!("{}.png", e.stamp_ns)), camera.width, camera.height, &e.render)?;
+        let compare = heldout_dir.join(format!("compare_{}.png", e.stamp_ns));
+        compare_png(&compare, camera.width, camera.height, &e)
+            .with_context(|| format!("drawing {}", compare.display()))?;
     }
     let map_path = out_dir.join("map.ply");
     slam::gs::ply::write_ply(&slam.mapper.gaussians, &map_path)?;

@@ -14,7 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use msgs::convert::odometry;
 use msgs::ros::{nav_msgs, sensor_msgs, tf2_msgs};
 use msgs::{ImuSample, LidarFrame, McapWriter, Recording, Stamp, StampedTransform, Trajectory, frames, topics};
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Point3};
 use serde_json::json;
 use slam::eval::traj;
 use slam::lio::{Extrinsics, Lio, LioConfig, LioError};
@@ -46,6 +46,10 @@ pub struct OdomArgs {
     /// Print one JSON object (and no progress bar).
     #[arg(long)]
     json: bool,
+    /// Draw the trajectory from above (against the ground truth when the recording has it, with the position error
+    /// over time) and the degenerate frames, as a PNG.
+    #[arg(long, value_name = "traj.png")]
+    plot: Option<PathBuf>,
 }
 
 fn tmp_path(p: &Path) -> PathBuf {
@@ -76,6 +80,9 @@ fn load_config(args: &OdomArgs) -> Result<LioConfig> {
 
 pub fn run(args: &OdomArgs) -> Result<()> {
     let cfg = load_config(args)?;
+    if let Some(p) = &args.plot {
+        crate::plot::check_writable(p).context("--plot")?;
+    }
     let rec = Recording::open(&args.bag).with_context(|| format!("--bag {}", args.bag.display()))?;
     let Some(lidar) = rec.full_lidar_topic() else {
         let names: Vec<&str> = topics::LIDAR_FULL_FRAMES.iter().map(|t| t.name).collect();
@@ -275,6 +282,13 @@ pub fn run(args: &OdomArgs) -> Result<()> {
             Err(e) => out["metrics_error"] = json!(e.to_string()),
         }
     }
+    if let Some(p) = &args.plot {
+        let degenerate: Vec<bool> = timing.iter().map(|t| t.degenerate).collect();
+        plot_trajectory(p, &args.bag, &est, &degenerate, &truth).with_context(|| format!("--plot {}", p.display()))?;
+        if !args.json {
+            eprintln!("plot: {}", p.display());
+        }
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -313,4 +327,136 @@ fn short_reason(reason: &str, kind: &str) -> String {
     } else {
         kind.to_string()
     }
+}
+
+/// `--plot`: the estimate from above — aligned onto the ground truth as the ATE is (SE(3), Umeyama) and drawn
+/// against it, with the position error over time — or alone, in its own frame, without a truth.
+fn plot_trajectory(
+    path: &Path,
+    bag: &Path,
+    est: &[(Stamp, Isometry3<f64>)],
+    degenerate: &[bool],
+    truth: &Trajectory,
+) -> Result<()> {
+    use crate::plot::{self, Mark, colours as c, err};
+    use plotters::prelude::*;
+    let t0 = est.first().map_or(Stamp::default(), |e| e.0);
+    let secs = |t: Stamp| (t - t0) as f64 * 1e-9;
+    let name = bag.file_name().map_or_else(|| bag.display().to_string(), |n| n.to_string_lossy().into_owned());
+    // Estimate positions (aligned when there is a truth), the truth at the same times, the error [cm].
+    let assoc: Vec<(usize, Isometry3<f64>)> =
+        est.iter().enumerate().filter_map(|(i, (t, _))| truth.at(*t).map(|g| (i, g))).collect();
+    let align = if assoc.len() >= 3 {
+        let pe: Vec<nalgebra::Vector3<f64>> = assoc.iter().map(|(i, _)| est[*i].1.translation.vector).collect();
+        let pg: Vec<nalgebra::Vector3<f64>> = assoc.iter().map(|(_, g)| g.translation.vector).collect();
+        traj::umeyama(&pe, &pg).ok()
+    } else {
+        None
+    };
+    let placed = |p: &Isometry3<f64>| {
+        let v = align.map_or(p.translation.vector, |a| (a * Point3::from(p.translation.vector)).coords);
+        (v.x, v.y)
+    };
+    let est_xy: Vec<(f64, f64)> = est.iter().map(|(_, p)| placed(p)).collect();
+    let degen_xy: Vec<(f64, f64)> = est_xy.iter().zip(degenerate).filter(|(_, d)| **d).map(|(p, _)| *p).collect();
+    let n_degen = degen_xy.len();
+    // (t [s], error [cm], degenerate) per frame with a truth.
+    type Errors = Vec<(f64, f64, bool)>;
+    let (truth_xy, errors): (Vec<(f64, f64)>, Errors) = match align {
+        Some(a) => assoc
+            .iter()
+            .map(|(i, g)| {
+                let e = (a * Point3::from(est[*i].1.translation.vector)).coords - g.translation.vector;
+                let d = degenerate.get(*i).copied().unwrap_or(false);
+                ((g.translation.vector.x, g.translation.vector.y), (secs(est[*i].0), e.norm() * 100.0, d))
+            })
+            .unzip(),
+        None => (Vec::new(), Vec::new()),
+    };
+    let title = match align {
+        Some(_) => {
+            let rmse = (errors.iter().map(|e| e.1 * e.1).sum::<f64>() / errors.len().max(1) as f64).sqrt();
+            format!("odometry over {name}: {} frames, ATE RMSE {rmse:.2} cm, {n_degen} degenerate", est.len())
+        }
+        None => format!("odometry over {name} (no ground truth in it): {} frames, {n_degen} degenerate", est.len()),
+    };
+    let with_truth = align.is_some();
+    let size = if with_truth { (1700, 760) } else { (1100, 760) };
+    let (xr, yr) = (
+        plot::span(est_xy.iter().chain(&truth_xy).map(|p| p.0), 0.1),
+        plot::span(est_xy.iter().chain(&truth_xy).map(|p| p.1), 0.1),
+    );
+    plot::draw_png(path, size, |root| {
+        let body = plot::title(&root.margin(8, 0, 0, 0), &title)?;
+        let (legend_area, panels) = body.split_vertically(44);
+        let mut entries = vec![
+            (Mark::Line(c::LEFT, 2), "odometry (aligned onto the truth)"),
+            (Mark::Cross(c::RED), "degenerate frame"),
+        ];
+        if with_truth {
+            entries.insert(0, (Mark::Line(c::DARK, 2), "ground truth"));
+            entries.push((Mark::Line(c::RIGHT, 2), "position error"));
+        } else {
+            entries[0] = (Mark::Line(c::LEFT, 2), "odometry (its own start frame)");
+        }
+        plot::legend(&legend_area, &entries)?;
+        let (top, right) = if with_truth { panels.split_horizontally(800) } else { (panels.clone(), panels.clone()) };
+        let (label_x, label_y, margin) = (50u32, 80u32, 12u32);
+        let (w, h) = top.dim_in_pixel();
+        let (xr, yr) = plot::equal_aspect(xr, yr, (w - label_y - 2 * margin, h - label_x - 2 * margin - 30));
+        let mut chart = ChartBuilder::on(&top)
+            .caption("from above", ("sans-serif", plot::AXIS + 2))
+            .margin(margin)
+            .x_label_area_size(label_x)
+            .y_label_area_size(label_y)
+            .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .light_line_style(RGBColor(246, 246, 246))
+            .x_desc("x [m]")
+            .y_desc("y [m]")
+            .axis_desc_style(("sans-serif", plot::AXIS))
+            .label_style(("sans-serif", plot::TICKS))
+            .draw()
+            .map_err(err)?;
+        chart.draw_series(LineSeries::new(truth_xy.iter().copied(), c::DARK.stroke_width(2))).map_err(err)?;
+        chart.draw_series(LineSeries::new(est_xy.iter().copied(), c::LEFT.stroke_width(2))).map_err(err)?;
+        chart.draw_series(degen_xy.iter().map(|p| Cross::new(*p, 6, c::RED.stroke_width(2)))).map_err(err)?;
+        let font = ("sans-serif", plot::TICKS).into_font();
+        if let (Some(s), Some(e)) = (est_xy.first(), est_xy.last()) {
+            for (p, text) in [(*s, "start"), (*e, "end")] {
+                let mark = EmptyElement::at(p)
+                    + Circle::new((0, 0), 5, c::LEFT.filled())
+                    + Text::new(text, (8, -20), font.clone());
+                chart.draw_series([mark]).map_err(err)?;
+            }
+        }
+        if !with_truth {
+            return Ok(());
+        }
+        let t_end = errors.last().map_or(1.0, |e| e.0).max(1e-3);
+        let e_max = errors.iter().map(|e| e.1).fold(0.0f64, f64::max).max(0.1) * 1.1;
+        let mut chart = ChartBuilder::on(&right)
+            .caption("position error after alignment", ("sans-serif", plot::AXIS + 2))
+            .margin(margin)
+            .x_label_area_size(label_x)
+            .y_label_area_size(label_y)
+            .build_cartesian_2d(0.0..t_end, 0.0..e_max)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .light_line_style(RGBColor(246, 246, 246))
+            .x_desc("time since the first pose [s]")
+            .y_desc("position error [cm]")
+            .axis_desc_style(("sans-serif", plot::AXIS))
+            .label_style(("sans-serif", plot::TICKS))
+            .draw()
+            .map_err(err)?;
+        chart.draw_series(LineSeries::new(errors.iter().map(|e| (e.0, e.1)), c::RIGHT.stroke_width(2))).map_err(err)?;
+        chart
+            .draw_series(errors.iter().filter(|e| e.2).map(|e| Cross::new((e.0, e.1), 6, c::RED.stroke_width(2))))
+            .map_err(err)?;
+        Ok(())
+    })
 }

@@ -425,6 +425,19 @@ fn physics_summary(
     }
 }
 
+/// The walk picture's title: what walked and how it ended.
+fn plot_title(s: &Summary) -> String {
+    let plural = if s.steps == 1 { "" } else { "s" };
+    let mut t = format!("walk: {} gait, {} step{plural} in {:.1} s", s.gait, s.steps, s.walk_s);
+    match &s.physics {
+        Some(p) if p.fell => t.push_str(", physics: FELL"),
+        Some(p) => t.push_str(&format!(", physics: {:.2} m walked", p.distance_m)),
+        None => t.push_str(", kinematic twin"),
+    }
+    t.push_str(&format!(", ZMP RMS {:.1} mm", s.zmp_rms_mm));
+    t
+}
+
 fn balance_config(args: &WalkArgs, cfg: &GaitConfig) -> Result<Option<gait::BalanceConfig>> {
     let pa = &args.physics;
     if pa.balance == OnOff::Off {
@@ -465,6 +478,9 @@ pub fn run(args: &WalkArgs) -> Result<()> {
     }
     rcfg.validate()?;
     let balance = balance_config(args, &cfg)?;
+    if let Some(p) = args.plot.as_ref().filter(|_| !args.physics.bench) {
+        crate::plot::check_writable(p).context("--plot")?;
+    }
     if let Some(sweep) = &args.physics.sweep {
         return run_sweep(args, sweep, model, robot.text, cfg, rcfg, rtext, balance);
     }
@@ -544,7 +560,8 @@ pub fn run(args: &WalkArgs) -> Result<()> {
         eprintln!("log: {}", path.display());
     }
     if let Some(path) = args.plot.as_ref().filter(|_| !bench) {
-        write_plot(path, &out.gait, &out.records).with_context(|| format!("drawing {}", path.display()))?;
+        let title = plot_title(&summary);
+        write_plot(path, &title, &out.gait, &out.records).with_context(|| format!("drawing {}", path.display()))?;
         eprintln!("plot: {}", path.display());
     }
     if let Some(p) = &summary.physics
@@ -676,84 +693,202 @@ fn parse_push(s: &str) -> Result<crate::runtime::plant::Push> {
     Ok((impulse, at))
 }
 
-/// `--plot`: the ZMP against the support polygons and the COM, from above (left) and over time (right: x on top, y
-/// below). Colours: feet grey, ZMP reference green, multibody ZMP red, COM blue. Drawn with `image` (no fonts).
-fn write_plot(path: &std::path::Path, walker: &GaitSource, records: &[TickRecord]) -> Result<()> {
-    use image::{Rgb, RgbImage};
-    const W: u32 = 1400;
-    const H: u32 = 700;
-    let ticks: Vec<&GaitTick> = records.iter().filter_map(|r| r.gait.as_ref()).collect();
-    if ticks.is_empty() {
-        bail!("no walk ticks to plot");
+/// `--plot`: from above (top: footholds, ZMP reference, the multibody ZMP, COM; with physics the simulator's pelvis
+/// and the fall) and over time (x, then y, on the support phases).
+fn write_plot(path: &std::path::Path, title: &str, walker: &GaitSource, records: &[TickRecord]) -> Result<()> {
+    use crate::plot::{self, Mark, colours as c, err};
+    use gait::Support;
+    use plotters::prelude::*;
+
+    let walk: Vec<(&TickRecord, &GaitTick)> = records.iter().filter_map(|r| r.gait.as_ref().map(|g| (r, g))).collect();
+    let Some(&(r0, g0)) = walk.first() else { bail!("no walk ticks to plot") };
+    // Record time (the run's) to walk time (the gait's), for the simulator's truth.
+    let offset = r0.t - g0.t;
+    let plan = match walker {
+        GaitSource::Plan(g) => Some(g.plan()),
+        GaitSource::Online(_) => None,
+    };
+    // Footholds: the start stance and every landing, as sole rectangles.
+    let mut feet: Vec<(usize, nalgebra::Vector2<f64>)> = Vec::new();
+    if let Some(p) = plan {
+        feet.extend(p.start_feet.iter().enumerate().map(|(i, f)| (i, p.foot_center(*f))));
+        feet.extend(p.steps.iter().map(|s| (usize::from(s.swing == kinematics::Side::Right), p.foot_center(s.to))));
     }
-    let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
-    let grey = Rgb([170, 170, 170]);
-    let (green, red, blue) = (Rgb([0, 150, 0]), Rgb([220, 0, 0]), Rgb([0, 60, 220]));
-    // A panel maps data (x range, y range) into a pixel rectangle, keeping aspect when asked.
-    struct Panel {
-        px: (f64, f64, f64, f64),
-        x: (f64, f64),
-        y: (f64, f64),
-    }
-    impl Panel {
-        fn map(&self, x: f64, y: f64) -> (f64, f64) {
-            let (l, t, r, b) = self.px;
-            (l + (x - self.x.0) / (self.x.1 - self.x.0) * (r - l), b - (y - self.y.0) / (self.y.1 - self.y.0) * (b - t))
+    let half = plan.map_or(nalgebra::Vector2::new(0.05, 0.03), |p| p.foot.half);
+    // The simulator's pelvis in the walk's frame: its motion since the first walk tick, from where the gait put it.
+    let truth: Vec<(f64, &crate::runtime::plant::Truth)> =
+        records.iter().filter(|r| r.t >= r0.t).filter_map(|r| r.truth.as_ref().map(|t| (r.t - offset, t))).collect();
+    let pelvis: Vec<(f64, f64)> = match truth.first() {
+        Some((_, t0)) => {
+            let inv = t0.t_world_base.inverse();
+            truth
+                .iter()
+                .map(|(_, t)| {
+                    let d = (inv * t.t_world_base).translation.vector;
+                    (g0.pelvis.x + d.x, g0.pelvis.y + d.y)
+                })
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    let fall = truth.iter().position(|(_, t)| t.fallen).map(|i| (truth[i].0, pelvis[i]));
+    let t_last = walk.last().map_or(g0.t, |w| w.1.t).max(fall.map_or(g0.t, |f| f.0));
+    // A little room after the end, so a fall at the last tick shows.
+    let t_end = t_last + 0.02 * (t_last - g0.t) + 1e-3;
+    // Support phases as runs of ticks.
+    let mut phases: Vec<(Support, f64, f64)> = Vec::new();
+    for (_, g) in &walk {
+        match phases.last_mut() {
+            Some(last) if last.0 == g.support => last.2 = g.t,
+            _ => phases.push((g.support, g.t, g.t)),
         }
     }
-    fn line(img: &mut RgbImage, p: &Panel, a: (f64, f64), b: (f64, f64), c: Rgb<u8>) {
-        let (a, b) = (p.map(a.0, a.1), p.map(b.0, b.1));
-        let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
-        for i in 0..=n {
-            let s = i as f64 / n as f64;
-            let (x, y) = (a.0 + (b.0 - a.0) * s, a.1 + (b.1 - a.1) * s);
-            if x >= 0.0 && y >= 0.0 && (x as u32) < img.width() && (y as u32) < img.height() {
-                img.put_pixel(x as u32, y as u32, c);
+    for k in 1..phases.len() {
+        phases[k - 1].2 = phases[k].1;
+    }
+
+    let xy = |f: &dyn Fn(&GaitTick) -> (f64, f64)| walk.iter().map(|(_, g)| f(g)).collect::<Vec<_>>();
+    let zmp_ref = xy(&|g| (g.zmp_ref.x, g.zmp_ref.y));
+    let zmp = xy(&|g| (g.zmp.x, g.zmp.y));
+    let com = xy(&|g| (g.com.x, g.com.y));
+
+    // The multibody ZMP spikes where the model's vertical force nears zero: it is drawn clipped and does not set
+    // the ranges.
+    let xs = feet.iter().flat_map(|(_, f)| [f.x - half.x, f.x + half.x]).chain(com.iter().map(|p| p.0));
+    let xs = xs.chain(pelvis.iter().map(|p| p.0)).chain(zmp_ref.iter().map(|p| p.0));
+    let ys = feet.iter().flat_map(|(_, f)| [f.y - half.y, f.y + half.y]).chain(com.iter().map(|p| p.1));
+    let ys = ys.chain(pelvis.iter().map(|p| p.1)).chain(zmp_ref.iter().map(|p| p.1));
+    let (x_range, y_range) = (plot::span(xs, 0.03), plot::span(ys, 0.03));
+
+    const W: u32 = 1600;
+    const LEGEND_H: u32 = 44;
+    // The top view's height follows its aspect (a long walk is a strip), within bounds.
+    let (label_x, label_y, margin) = (50u32, 80u32, 12u32);
+    let plot_w = W - label_y - 2 * margin;
+    let ideal = f64::from(plot_w) * (y_range.1 - y_range.0) / (x_range.1 - x_range.0);
+    let top_h = (ideal.clamp(220.0, 620.0) as u32) + label_x + 2 * margin + 34;
+    let time_h = 330;
+    let h = 54 + LEGEND_H + top_h + LEGEND_H + 2 * time_h;
+    let (x_range, y_range) = plot::equal_aspect(x_range, y_range, (plot_w, top_h - label_x - 2 * margin - 34));
+
+    plot::draw_png(path, (W, h), |root| {
+        let body = plot::title(&root.margin(8, 0, 0, 0), title)?;
+        let (top_legend, rest) = body.split_vertically(LEGEND_H);
+        let (top, rest) = rest.split_vertically(top_h);
+        let (time_legend, rest) = rest.split_vertically(LEGEND_H);
+        let (px, py) = rest.split_vertically(time_h);
+
+        let mut entries = vec![
+            (Mark::Outline(c::LEFT), "left footholds (plan)"),
+            (Mark::Outline(c::RIGHT), "right footholds (plan)"),
+            (Mark::Line(c::GREEN, 3), "ZMP reference"),
+            (Mark::Line(c::RED, 2), "ZMP of the commanded motion (multibody model)"),
+            (Mark::Line(c::PURPLE, 2), "COM"),
+        ];
+        if !pelvis.is_empty() {
+            entries.push((Mark::Line(c::DARK, 2), "pelvis (simulator truth)"));
+        }
+        if fall.is_some() {
+            entries.push((Mark::Cross(c::RED), "fall (simulator truth)"));
+        }
+        plot::legend(&top_legend, &entries)?;
+
+        let mut chart = ChartBuilder::on(&top)
+            .caption("from above", ("sans-serif", plot::AXIS + 2))
+            .margin(margin)
+            .x_label_area_size(label_x)
+            .y_label_area_size(label_y)
+            .build_cartesian_2d(x_range.0..x_range.1, y_range.0..y_range.1)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .light_line_style(RGBColor(246, 246, 246))
+            .x_desc("x, forward [m]")
+            .y_desc("y, left [m]")
+            .axis_desc_style(("sans-serif", plot::AXIS))
+            .label_style(("sans-serif", plot::TICKS))
+            .draw()
+            .map_err(err)?;
+        for &(side, f) in &feet {
+            let (fill, stroke) = if side == 0 { (c::LEFT_LIGHT, c::LEFT) } else { (c::RIGHT_LIGHT, c::RIGHT) };
+            let corners = [(f.x - half.x, f.y - half.y), (f.x + half.x, f.y + half.y)];
+            chart.draw_series([Rectangle::new(corners, fill.mix(0.6).filled())]).map_err(err)?;
+            chart.draw_series([Rectangle::new(corners, ShapeStyle::from(&stroke).stroke_width(2))]).map_err(err)?;
+        }
+        for (pts, colour, width) in
+            [(&zmp_ref, c::GREEN, 3), (&zmp, c::RED, 1), (&com, c::PURPLE, 2), (&pelvis, c::DARK, 2)]
+        {
+            for run in plot::runs_inside(pts, x_range, y_range) {
+                chart.draw_series(LineSeries::new(run, ShapeStyle::from(&colour).stroke_width(width))).map_err(err)?;
             }
         }
-    }
-    let polyline = |img: &mut RgbImage, p: &Panel, pts: &[(f64, f64)], c: Rgb<u8>| {
-        for w in pts.windows(2) {
-            line(img, p, w[0], w[1], c);
+        if let Some((t, p)) = fall {
+            let font = ("sans-serif", plot::LEGEND).into_font().color(&c::RED);
+            let mark = EmptyElement::at(p)
+                + Cross::new((0, 0), 12, ShapeStyle::from(&c::RED).stroke_width(4))
+                + Text::new(format!("fell at {t:.2} s"), (16, -24), font);
+            chart.draw_series([mark]).map_err(err)?;
         }
-    };
-    let fold = |f: &dyn Fn(&GaitTick) -> f64| {
-        ticks.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| (lo.min(f(t)), hi.max(f(t))))
-    };
-    // Top view, equal scale on both axes, padded by a foot.
-    let (x0, x1) = fold(&|t| t.feet[0].x.min(t.feet[1].x));
-    let (x0, x1) = (x0 - 0.08, x1.max(x0 + 0.1) + 0.1);
-    let ys = (x1 - x0) * 0.5 * 640.0 / 680.0;
-    let top = Panel { px: (10.0, 30.0, 690.0, 670.0), x: (x0, x1), y: (-ys, ys) };
-    let mut poly = Vec::new();
-    for t in ticks.iter().step_by(5) {
-        poly.clear();
-        poly.extend(walker.support_polygon(t).iter().map(|v| (v.x, v.y)));
-        if let Some(first) = poly.first().copied() {
-            poly.push(first);
+
+        plot::legend(
+            &time_legend,
+            &[
+                (Mark::Patch(c::LEFT_LIGHT), "single support, left"),
+                (Mark::Patch(c::RIGHT_LIGHT), "single support, right"),
+                (Mark::Patch(c::DOUBLE_LIGHT), "double support"),
+                (Mark::Line(c::GREEN, 3), "ZMP reference"),
+                (Mark::Line(c::RED, 2), "ZMP (multibody model)"),
+                (Mark::Line(c::PURPLE, 2), "COM"),
+            ],
+        )?;
+        for (area, axis, name) in [(&px, 0usize, "x, forward [m]"), (&py, 1usize, "y, left [m]")] {
+            let v = |p: &(f64, f64)| if axis == 0 { p.0 } else { p.1 };
+            let range = plot::span(zmp_ref.iter().chain(&com).map(v), 0.01);
+            // The multibody ZMP widens it by up to 3 cm (beyond: a spike, clipped).
+            let near = zmp.iter().map(v).filter(|z| *z > range.0 - 0.03 && *z < range.1 + 0.03);
+            let range = near.fold(range, |(a, b), z| (a.min(z - 0.005), b.max(z + 0.005)));
+            let mut chart = ChartBuilder::on(area)
+                .margin(margin)
+                .x_label_area_size(label_x)
+                .y_label_area_size(label_y)
+                .build_cartesian_2d(g0.t..t_end, range.0..range.1)
+                .map_err(err)?;
+            chart
+                .configure_mesh()
+                .light_line_style(RGBColor(246, 246, 246))
+                .x_desc("walk time [s]")
+                .y_desc(name)
+                .axis_desc_style(("sans-serif", plot::AXIS))
+                .label_style(("sans-serif", plot::TICKS))
+                .draw()
+                .map_err(err)?;
+            chart
+                .draw_series(phases.iter().map(|&(s, a, b)| {
+                    let fill = match s {
+                        Support::Left => c::LEFT_LIGHT,
+                        Support::Right => c::RIGHT_LIGHT,
+                        Support::Double => c::DOUBLE_LIGHT,
+                    };
+                    Rectangle::new([(a, range.0), (b, range.1)], fill.filled())
+                }))
+                .map_err(err)?;
+            let series = |pts: &[(f64, f64)]| walk.iter().zip(pts).map(|((_, g), p)| (g.t, v(p))).collect::<Vec<_>>();
+            for (pts, colour, width) in [(&zmp_ref, c::GREEN, 3), (&zmp, c::RED, 1), (&com, c::PURPLE, 2)] {
+                for run in plot::runs_inside(&series(pts), (g0.t, t_end), range) {
+                    chart
+                        .draw_series(LineSeries::new(run, ShapeStyle::from(&colour).stroke_width(width)))
+                        .map_err(err)?;
+                }
+            }
+            if let Some((t, _)) = fall.filter(|f| f.0 <= t_end) {
+                chart
+                    .draw_series([PathElement::new([(t, range.0), (t, range.1)], c::RED.stroke_width(3))])
+                    .map_err(err)?;
+                let font = ("sans-serif", plot::LEGEND).into_font().color(&c::RED);
+                let label = EmptyElement::at((t, range.1)) + Text::new("fell", (-44, 6), font);
+                chart.draw_series([label]).map_err(err)?;
+            }
         }
-        polyline(&mut img, &top, &poly, grey);
-    }
-    let path_of = |f: &dyn Fn(&GaitTick) -> (f64, f64)| ticks.iter().map(|t| f(t)).collect::<Vec<_>>();
-    polyline(&mut img, &top, &path_of(&|t| (t.zmp_ref.x, t.zmp_ref.y)), green);
-    polyline(&mut img, &top, &path_of(&|t| (t.zmp.x, t.zmp.y)), red);
-    polyline(&mut img, &top, &path_of(&|t| (t.com.x, t.com.y)), blue);
-    // Over time.
-    let (t0, t1) = (ticks[0].t, ticks[ticks.len() - 1].t.max(ticks[0].t + 1e-3));
-    // Each time panel spans the lowest and highest of ZMP, reference and COM on its axis, padded by 1 cm.
-    let (x_lo, _) = fold(&|t| t.zmp.x.min(t.zmp_ref.x).min(t.com.x));
-    let (_, x_hi) = fold(&|t| t.zmp.x.max(t.zmp_ref.x).max(t.com.x));
-    let (y_lo, _) = fold(&|t| t.zmp.y.min(t.zmp_ref.y).min(t.com.y));
-    let (_, y_hi) = fold(&|t| t.zmp.y.max(t.zmp_ref.y).max(t.com.y));
-    let px = Panel { px: (710.0, 30.0, 1390.0, 340.0), x: (t0, t1), y: (x_lo - 0.01, x_hi + 0.01) };
-    let py = Panel { px: (710.0, 370.0, 1390.0, 670.0), x: (t0, t1), y: (y_lo - 0.01, y_hi + 0.01) };
-    for (panel, axis) in [(&px, 0usize), (&py, 1usize)] {
-        line(&mut img, panel, (t0, panel.y.0), (t1, panel.y.0), grey);
-        let v = |p: &nalgebra::Vector2<f64>| p[axis];
-        polyline(&mut img, panel, &path_of(&|t| (t.t, v(&t.zmp_ref))), green);
-        polyline(&mut img, panel, &path_of(&|t| (t.t, v(&t.zmp))), red);
-        polyline(&mut img, panel, &path_of(&|t| (t.t, t.com[axis])), blue);
-    }
-    img.save(path)?;
-    Ok(())
+        Ok(())
+    })
 }
