@@ -1,5 +1,5 @@
-//! Files in and out: point clouds (PCD ascii / binary / binary_compressed with LZF, PLY ascii / binary
-//! little-endian) with x, y, z and intensity; the ROS camera_info YAML; the extrinsic YAML
+//! Files in and out: point clouds (PCD ascii / binary / binary_compressed through `pcd-rs`, PLY ascii / binary
+//! little- and big-endian through `ply-rs-bw`) with x, y, z and intensity; the ROS camera_info YAML; the extrinsic YAML
 //! (`T_camera_lidar: {translation, rotation: [qx, qy, qz, qw]}`); images; LiDAR and camera frames from an MCAP
 //! recording. Every reader names the file and what is wrong; writers go through a temporary file and a rename, so a
 //! failed run never leaves a half-written file behind.
@@ -13,7 +13,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
 use crate::CalibError;
-use crate::cloud::{Cloud, CloudPoint};
+use crate::cloud::Cloud;
 
 fn fmt_err(path: &Path, reason: impl Into<String>) -> CalibError {
     CalibError::Format { path: path.to_path_buf(), reason: reason.into() }
@@ -34,375 +34,107 @@ pub fn read_cloud(path: &Path) -> Result<Cloud, CalibError> {
     }
 }
 
-// ------------------------------------------------------------------------------------------------ LZF
-
-/// LZF decompression (liblzf's format, used by PCL's binary_compressed): control byte < 32 = literal run of
-/// ctrl + 1 bytes; otherwise a back reference of length (ctrl >> 5) + 2 (7 = extended by the next byte) at distance
-/// ((ctrl & 31) << 8) + next byte + 1.
-pub fn lzf_decompress(input: &[u8], expected_len: usize) -> Result<Vec<u8>, String> {
-    let mut out: Vec<u8> = Vec::with_capacity(expected_len);
-    let mut ip = 0usize;
-    while ip < input.len() {
-        let ctrl = input[ip] as usize;
-        ip += 1;
-        if ctrl < 32 {
-            let n = ctrl + 1;
-            if ip + n > input.len() {
-                return Err(format!("literal run of {n} bytes at {ip} runs past the end ({} bytes)", input.len()));
-            }
-            out.extend_from_slice(&input[ip..ip + n]);
-            ip += n;
-        } else {
-            let mut len = ctrl >> 5;
-            if len == 7 {
-                let b = *input.get(ip).ok_or("truncated back reference length")?;
-                len += b as usize;
-                ip += 1;
-            }
-            len += 2;
-            let b = *input.get(ip).ok_or("truncated back reference offset")?;
-            ip += 1;
-            let back = ((ctrl & 0x1f) << 8) + b as usize + 1;
-            if back > out.len() {
-                return Err(format!("back reference {back} bytes before the start (at output {})", out.len()));
-            }
-            let start = out.len() - back;
-            for k in 0..len {
-                let v = out[start + k];
-                out.push(v);
-            }
-        }
-        if out.len() > expected_len {
-            return Err(format!("output grows past the {expected_len} bytes the header promises"));
-        }
-    }
-    if out.len() != expected_len {
-        return Err(format!("decompressed {} bytes, header says {expected_len}", out.len()));
-    }
-    Ok(out)
-}
-
 // ------------------------------------------------------------------------------------------------ PCD
-
-#[derive(Debug, Clone)]
-struct Field {
-    name: String,
-    size: usize,
-    kind: u8,
-    count: usize,
-}
-
-fn read_scalar(b: &[u8], kind: u8, size: usize) -> f64 {
-    match (kind, size) {
-        (b'F', 4) => f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        (b'F', 8) => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]),
-        (b'U', 1) => f64::from(b[0]),
-        (b'U', 2) => f64::from(u16::from_le_bytes([b[0], b[1]])),
-        (b'U', 4) => f64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        (b'U', 8) => u64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64,
-        (b'I', 1) => f64::from(b[0] as i8),
-        (b'I', 2) => f64::from(i16::from_le_bytes([b[0], b[1]])),
-        (b'I', 4) => f64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]])),
-        (b'I', 8) => i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f64,
-        _ => f64::NAN,
-    }
-}
 
 const INTENSITY_NAMES: [&str; 5] = ["intensity", "reflectivity", "reflectance", "scalar_intensity", "i"];
 
-/// Parses a PCD file (v0.6/0.7): DATA ascii, binary or binary_compressed.
+/// The first element of a PCD field as f64 (any of its types).
+fn pcd_value(f: &pcd_rs::Field) -> f64 {
+    use pcd_rs::Field as F;
+    match f {
+        F::I8(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::I16(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::I32(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::I64(v) => v.first().map_or(f64::NAN, |x| *x as f64),
+        F::U8(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::U16(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::U32(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::U64(v) => v.first().map_or(f64::NAN, |x| *x as f64),
+        F::F32(v) => v.first().map_or(f64::NAN, |x| f64::from(*x)),
+        F::F64(v) => v.first().copied().unwrap_or(f64::NAN),
+    }
+}
+
+/// Parses a PCD file (v0.5–0.7): DATA ascii, binary or binary_compressed (`pcd-rs` reads them; points with a
+/// non-finite coordinate are left out).
 pub fn parse_pcd(bytes: &[u8], path: &Path) -> Result<Cloud, CalibError> {
-    let mut fields: Vec<Field> = Vec::new();
-    let (mut names, mut sizes, mut types, mut counts) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let mut points: Option<usize> = None;
-    let (mut width, mut height) = (None, None);
-    let mut pos = 0usize;
-    let mut data_kind = None;
-    while pos < bytes.len() {
-        let end = bytes[pos..].iter().position(|b| *b == b'\n').map(|e| pos + e).unwrap_or(bytes.len());
-        let line = std::str::from_utf8(&bytes[pos..end]).map_err(|_| fmt_err(path, "header is not text"))?.trim();
-        pos = end + 1;
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let mut it = line.split_whitespace();
-        let key = it.next().unwrap_or("").to_ascii_uppercase();
-        let rest: Vec<&str> = it.collect();
-        let parse_usize = |v: &str, k: &str| {
-            v.parse::<usize>().map_err(|_| fmt_err(path, format!("header {k}: {v:?} is not a count")))
-        };
-        match key.as_str() {
-            "VERSION" | "VIEWPOINT" => {}
-            "FIELDS" => names = rest.iter().map(|s| s.to_string()).collect(),
-            "SIZE" => sizes = rest.iter().map(|s| parse_usize(s, "SIZE")).collect::<Result<_, _>>()?,
-            "TYPE" => types = rest.iter().map(|s| s.as_bytes().first().copied().unwrap_or(b'?')).collect(),
-            "COUNT" => counts = rest.iter().map(|s| parse_usize(s, "COUNT")).collect::<Result<_, _>>()?,
-            "WIDTH" => width = Some(parse_usize(rest.first().copied().unwrap_or(""), "WIDTH")?),
-            "HEIGHT" => height = Some(parse_usize(rest.first().copied().unwrap_or(""), "HEIGHT")?),
-            "POINTS" => points = Some(parse_usize(rest.first().copied().unwrap_or(""), "POINTS")?),
-            "DATA" => {
-                data_kind = Some(rest.first().copied().unwrap_or("").to_ascii_lowercase());
-                break;
-            }
-            other => return Err(fmt_err(path, format!("unknown PCD header line {other:?}"))),
-        }
-    }
-    let data_kind = data_kind.ok_or_else(|| fmt_err(path, "no DATA line: not a PCD file"))?;
-    if counts.is_empty() {
-        counts = vec![1; names.len()];
-    }
-    if names.is_empty() || sizes.len() != names.len() || types.len() != names.len() || counts.len() != names.len() {
-        return Err(fmt_err(
-            path,
-            format!(
-                "FIELDS ({}), SIZE ({}), TYPE ({}) and COUNT ({}) disagree",
-                names.len(),
-                sizes.len(),
-                types.len(),
-                counts.len()
-            ),
-        ));
-    }
-    for i in 0..names.len() {
-        let ok = matches!((types[i], sizes[i]), (b'F', 4 | 8) | (b'U' | b'I', 1 | 2 | 4 | 8));
-        if !ok {
-            return Err(fmt_err(
-                path,
-                format!("field {}: TYPE {} SIZE {} unsupported", names[i], types[i] as char, sizes[i]),
-            ));
-        }
-        fields.push(Field { name: names[i].clone(), size: sizes[i], kind: types[i], count: counts[i] });
-    }
-    let n = points.or(match (width, height) {
-        (Some(w), Some(h)) => Some(w * h),
-        _ => None,
-    });
-    let n = n.ok_or_else(|| fmt_err(path, "no POINTS (or WIDTH × HEIGHT) in the header"))?;
-    let find = |want: &[&str]| fields.iter().position(|f| want.iter().any(|w| f.name.eq_ignore_ascii_case(w)));
+    let reader = pcd_rs::DynReader::from_bytes(bytes).map_err(|e| fmt_err(path, format!("PCD header: {e}")))?;
+    let names: Vec<String> = reader.meta().field_defs.fields.iter().map(|f| f.name.clone()).collect();
+    let find = |want: &[&str]| names.iter().position(|n| want.iter().any(|w| n.eq_ignore_ascii_case(w)));
     let (ix, iy, iz) = match (find(&["x"]), find(&["y"]), find(&["z"])) {
         (Some(a), Some(b), Some(c)) => (a, b, c),
         _ => return Err(fmt_err(path, format!("needs fields x, y, z; has {names:?}"))),
     };
     let ii = find(&INTENSITY_NAMES);
-    let body = &bytes[pos.min(bytes.len())..];
-    let point_size: usize = fields.iter().map(|f| f.size * f.count).sum();
+    let (expected, data_kind) = (reader.meta().num_points, reader.meta().data);
     let mut cloud = Cloud::default();
-    let mut push = |x: f64, y: f64, z: f64, i: f64| {
-        if x.is_finite() && y.is_finite() && z.is_finite() {
-            cloud.points.push(CloudPoint {
-                x: x as f32,
-                y: y as f32,
-                z: z as f32,
-                intensity: if i.is_finite() { i as f32 } else { 0.0 },
-            });
-        }
-    };
-    match data_kind.as_str() {
-        "ascii" => {
-            let text = std::str::from_utf8(body).map_err(|_| fmt_err(path, "ascii data is not text"))?;
-            // Column of each field's first element.
-            let mut col = Vec::with_capacity(fields.len());
-            let mut c = 0;
-            for f in &fields {
-                col.push(c);
-                c += f.count;
-            }
-            let mut seen = 0usize;
-            for (ln, line) in text.lines().enumerate() {
-                let line = line.trim();
-                if line.is_empty() {
-                    continue;
-                }
-                if seen == n {
-                    break;
-                }
-                let vals: Vec<&str> = line.split_whitespace().collect();
-                if vals.len() < c {
-                    return Err(fmt_err(path, format!("data line {}: {} values, fields need {c}", ln + 1, vals.len())));
-                }
-                let get = |k: usize| -> Result<f64, CalibError> {
-                    let s = vals[col[k]];
-                    s.parse::<f64>()
-                        .or_else(|_| if s.eq_ignore_ascii_case("nan") { Ok(f64::NAN) } else { Err(()) })
-                        .map_err(|_| fmt_err(path, format!("data line {}: {:?} is not a number", ln + 1, s)))
-                };
-                let i = match ii {
-                    Some(k) => get(k)?,
-                    None => 0.0,
-                };
-                push(get(ix)?, get(iy)?, get(iz)?, i);
-                seen += 1;
-            }
-            if seen < n {
-                return Err(fmt_err(path, format!("{seen} data lines, header says {n} points")));
-            }
-        }
-        "binary" => {
-            if body.len() < n * point_size {
-                return Err(fmt_err(
-                    path,
-                    format!("binary data has {} bytes, {n} points need {}", body.len(), n * point_size),
-                ));
-            }
-            let mut off = Vec::with_capacity(fields.len());
-            let mut o = 0;
-            for f in &fields {
-                off.push(o);
-                o += f.size * f.count;
-            }
-            for p in 0..n {
-                let rec = &body[p * point_size..(p + 1) * point_size];
-                let v = |k: usize| read_scalar(&rec[off[k]..], fields[k].kind, fields[k].size);
-                push(v(ix), v(iy), v(iz), ii.map(v).unwrap_or(0.0));
-            }
-        }
-        "binary_compressed" => {
-            if body.len() < 8 {
-                return Err(fmt_err(path, "binary_compressed data shorter than its 8-byte size header"));
-            }
-            let csize = u32::from_le_bytes([body[0], body[1], body[2], body[3]]) as usize;
-            let usize_ = u32::from_le_bytes([body[4], body[5], body[6], body[7]]) as usize;
-            if body.len() < 8 + csize {
-                return Err(fmt_err(path, format!("compressed size {csize} but only {} bytes follow", body.len() - 8)));
-            }
-            if usize_ != n * point_size {
-                return Err(fmt_err(path, format!("uncompressed size {usize_}, {n} points × {point_size} B expected")));
-            }
-            let raw = lzf_decompress(&body[8..8 + csize], usize_).map_err(|e| fmt_err(path, format!("LZF: {e}")))?;
-            // Field-major layout: all points' x, then all y, ...
-            let mut base = Vec::with_capacity(fields.len());
-            let mut o = 0;
-            for f in &fields {
-                base.push(o);
-                o += f.size * f.count * n;
-            }
-            for p in 0..n {
-                let v = |k: usize| {
-                    let f = &fields[k];
-                    read_scalar(&raw[base[k] + p * f.size * f.count..], f.kind, f.size)
-                };
-                push(v(ix), v(iy), v(iz), ii.map(v).unwrap_or(0.0));
-            }
-        }
-        other => return Err(fmt_err(path, format!("DATA {other:?} is not ascii, binary or binary_compressed"))),
+    let mut read = 0u64;
+    for rec in reader {
+        let rec = rec.map_err(|e| {
+            fmt_err(path, format!("{:?} data ends or is bad at point {read} of {expected}: {e}", data_kind))
+        })?;
+        let v = |k: usize| rec.0.get(k).map_or(f64::NAN, pcd_value);
+        cloud.push_checked(v(ix), v(iy), v(iz), ii.map(v).unwrap_or(0.0));
+        read += 1;
+    }
+    if read < expected {
+        return Err(fmt_err(path, format!("{read} points of data, the header says {expected}")));
     }
     Ok(cloud)
 }
 
 // ------------------------------------------------------------------------------------------------ PLY
 
-fn ply_type(name: &str) -> Option<(u8, usize)> {
-    Some(match name {
-        "char" | "int8" => (b'I', 1),
-        "uchar" | "uint8" => (b'U', 1),
-        "short" | "int16" => (b'I', 2),
-        "ushort" | "uint16" => (b'U', 2),
-        "int" | "int32" => (b'I', 4),
-        "uint" | "uint32" => (b'U', 4),
-        "float" | "float32" => (b'F', 4),
-        "double" | "float64" => (b'F', 8),
-        _ => return None,
-    })
+/// A PLY vertex as the cloud needs it: x, y, z and the first intensity-like property, any scalar type.
+#[derive(Debug, Clone, Copy)]
+struct PlyVertex {
+    xyz: [f64; 3],
+    seen: u8,
+    intensity: f64,
 }
 
-/// Parses a PLY file whose first element is `vertex` (ascii or binary_little_endian).
+impl ply_rs_bw::ply::PropertyAccess for PlyVertex {
+    fn new() -> Self {
+        PlyVertex { xyz: [f64::NAN; 3], seen: 0, intensity: 0.0 }
+    }
+
+    fn set_property(&mut self, name: &str, p: ply_rs_bw::ply::Property) -> ply_rs_bw::ply::PropertyAccessResult {
+        use ply_rs_bw::ply::PropertyAccessResult::{Ignored, Set};
+        let v = match p {
+            ply_rs_bw::ply::Property::Double(d) => d,
+            other => match other.to_f32_lossy() {
+                Some(v) => f64::from(v),
+                None => return Ignored,
+            },
+        };
+        let axis = ["x", "y", "z"].iter().position(|a| name.eq_ignore_ascii_case(a));
+        match axis {
+            Some(k) => {
+                self.xyz[k] = v;
+                self.seen |= 1 << k;
+                Set
+            }
+            None if INTENSITY_NAMES.iter().any(|n| name.eq_ignore_ascii_case(n)) => {
+                self.intensity = v;
+                Set
+            }
+            None => Ignored,
+        }
+    }
+}
+
+/// Parses a PLY file's `vertex` element (ascii, binary little- or big-endian; `ply-rs-bw` reads them).
 pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Cloud, CalibError> {
-    let mut pos = 0usize;
-    let mut lines = Vec::new();
-    loop {
-        let end = bytes[pos..]
-            .iter()
-            .position(|b| *b == b'\n')
-            .map(|e| pos + e)
-            .ok_or_else(|| fmt_err(path, "no end_header"))?;
-        let line =
-            std::str::from_utf8(&bytes[pos..end]).map_err(|_| fmt_err(path, "header is not text"))?.trim().to_string();
-        pos = end + 1;
-        if line == "end_header" {
-            break;
-        }
-        lines.push(line);
+    let parser = ply_rs_bw::parser::Parser::<PlyVertex>::new();
+    let mut reader = std::io::BufReader::new(bytes);
+    let ply = parser.read_ply(&mut reader).map_err(|e| fmt_err(path, format!("not a readable PLY: {e}")))?;
+    let vertices = ply.payload.get("vertex").ok_or_else(|| fmt_err(path, "no `vertex` element"))?;
+    if let Some(n) = vertices.iter().position(|v| v.seen != 0b111) {
+        return Err(fmt_err(path, format!("vertex {n}: needs x, y, z")));
     }
-    if lines.first().map(String::as_str) != Some("ply") {
-        return Err(fmt_err(path, "does not start with `ply`"));
-    }
-    let mut format = None;
-    let mut n = None;
-    let mut props: Vec<(String, u8, usize)> = Vec::new();
-    let mut in_vertex = false;
-    let mut vertex_first = None;
-    for l in &lines[1..] {
-        let t: Vec<&str> = l.split_whitespace().collect();
-        match t.first().copied() {
-            Some("format") => format = t.get(1).map(|s| s.to_string()),
-            Some("element") => {
-                in_vertex = t.get(1) == Some(&"vertex");
-                if in_vertex {
-                    n = t.get(2).and_then(|s| s.parse::<usize>().ok());
-                    vertex_first.get_or_insert(true);
-                } else {
-                    vertex_first.get_or_insert(false);
-                }
-            }
-            Some("property") if in_vertex => {
-                if t.get(1) == Some(&"list") {
-                    return Err(fmt_err(path, "list properties in `vertex` are not supported"));
-                }
-                let (Some(ty), Some(name)) = (t.get(1), t.get(2)) else {
-                    return Err(fmt_err(path, format!("bad property line {l:?}")));
-                };
-                let (k, s) = ply_type(ty).ok_or_else(|| fmt_err(path, format!("property type {ty:?} unknown")))?;
-                props.push((name.to_string(), k, s));
-            }
-            _ => {}
-        }
-    }
-    if vertex_first != Some(true) {
-        return Err(fmt_err(path, "the first element must be `vertex`"));
-    }
-    let n = n.ok_or_else(|| fmt_err(path, "element vertex has no count"))?;
-    let find = |want: &[&str]| props.iter().position(|p| want.iter().any(|w| p.0.eq_ignore_ascii_case(w)));
-    let (ix, iy, iz) = match (find(&["x"]), find(&["y"]), find(&["z"])) {
-        (Some(a), Some(b), Some(c)) => (a, b, c),
-        _ => return Err(fmt_err(path, "vertex needs x, y, z")),
-    };
-    let ii = find(&INTENSITY_NAMES);
-    let body = &bytes[pos.min(bytes.len())..];
     let mut cloud = Cloud::default();
-    match format.as_deref() {
-        Some("ascii") => {
-            let text = std::str::from_utf8(body).map_err(|_| fmt_err(path, "ascii body is not text"))?;
-            let mut it = text.lines().filter(|l| !l.trim().is_empty());
-            for p in 0..n {
-                let line = it.next().ok_or_else(|| fmt_err(path, format!("{p} vertices, header says {n}")))?;
-                let v: Vec<f64> = line.split_whitespace().map(|s| s.parse::<f64>().unwrap_or(f64::NAN)).collect();
-                if v.len() < props.len() {
-                    return Err(fmt_err(
-                        path,
-                        format!("vertex {p}: {} values for {} properties", v.len(), props.len()),
-                    ));
-                }
-                cloud.push_checked(v[ix], v[iy], v[iz], ii.map(|k| v[k]).unwrap_or(0.0));
-            }
-        }
-        Some("binary_little_endian") => {
-            let size: usize = props.iter().map(|p| p.2).sum();
-            if body.len() < n * size {
-                return Err(fmt_err(path, format!("binary body {} bytes, {n} vertices need {}", body.len(), n * size)));
-            }
-            let mut off = Vec::new();
-            let mut o = 0;
-            for p in &props {
-                off.push(o);
-                o += p.2;
-            }
-            for p in 0..n {
-                let rec = &body[p * size..(p + 1) * size];
-                let v = |k: usize| read_scalar(&rec[off[k]..], props[k].1, props[k].2);
-                cloud.push_checked(v(ix), v(iy), v(iz), ii.map(v).unwrap_or(0.0));
-            }
-        }
-        other => return Err(fmt_err(path, format!("format {other:?}: want ascii or binary_little_endian"))),
+    for v in vertices {
+        cloud.push_checked(v.xyz[0], v.xyz[1], v.xyz[2], v.intensity);
     }
     Ok(cloud)
 }
@@ -619,22 +351,22 @@ pub struct BagData {
 }
 
 /// Reads the first `max_lidar_frames` full LiDAR frames — on `/livox/lidar`, else an older recording's
-/// `/lidar/points` ([`msgs::topics::LIDAR_FULL_FRAMES`]) — and `/camera/image_raw`, `/camera/camera_info`. A cut
-/// recording (a killed run's `.part`) is read up to its damage.
+/// `/lidar/points` ([`msgs::topics::LIDAR_FULL_FRAMES`]) — the colour images (`/camera/image_raw/compressed`, else
+/// `/camera/image_raw`) and `/camera/camera_info`. A cut recording (a killed run's `.part`) is read up to its damage.
 pub fn read_bag(path: &Path, max_lidar_frames: usize, max_images: usize) -> Result<BagData, CalibError> {
     let rec = msgs::Recording::open(path).map_err(|e| fmt_err(path, e.to_string()))?;
     let mut out = BagData::default();
     let lidar = rec.full_lidar_topic().map(|t| t.name);
-    let (image, info) = (msgs::topics::CAMERA_IMAGE.name, msgs::topics::CAMERA_INFO.name);
-    let wanted: Vec<&str> = lidar.into_iter().chain([image, info]).collect();
+    let image = rec.colour_topic();
+    let info = msgs::topics::CAMERA_INFO.name;
+    let wanted: Vec<&str> = lidar.into_iter().chain(image).chain([info]).collect();
     for m in rec.messages_on(&wanted).map_err(|e| fmt_err(path, e.to_string()))? {
         let t = m.topic.as_str();
         if Some(t) == lidar && out.lidar.len() < max_lidar_frames {
             let pc: sensor_msgs::PointCloud2 = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
             out.lidar.push(LidarFrame::from_pointcloud2(&pc).map_err(|e| fmt_err(path, e.to_string()))?);
-        } else if t == image && out.images.len() < max_images {
-            let im: sensor_msgs::Image = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
-            out.images.push(Image::from_ros(&im).map_err(|e| fmt_err(path, e.to_string()))?);
+        } else if Some(t) == image && out.images.len() < max_images {
+            out.images.push(m.decode_image().map_err(|e| fmt_err(path, e.to_string()))?);
         } else if t == info && out.intrinsics.is_none() {
             let ci: sensor_msgs::CameraInfo = m.decode().map_err(|e| fmt_err(path, e.to_string()))?;
             out.intrinsics = Some(CameraIntrinsics::from_camera_info(&ci).map_err(|e| fmt_err(path, e.to_string()))?);
@@ -651,7 +383,7 @@ pub fn read_bag(path: &Path, max_lidar_frames: usize, max_images: usize) -> Resu
 mod tests {
     use super::*;
 
-    /// A tiny LZF compressor (literals and greedy back references) to round-trip the decompressor.
+    /// A tiny LZF compressor (literals and greedy back references) to write a binary_compressed PCD.
     fn lzf_compress(input: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
         let mut lit: Vec<u8> = Vec::new();
@@ -695,16 +427,6 @@ mod tests {
     }
 
     #[test]
-    fn lzf_round_trips_and_rejects_garbage() {
-        let data: Vec<u8> = (0..5000u32).map(|i| ((i / 7) % 13) as u8 ^ (i % 3) as u8).collect();
-        let c = lzf_compress(&data);
-        assert!(c.len() < data.len() / 2);
-        assert_eq!(lzf_decompress(&c, data.len()).unwrap(), data);
-        assert!(lzf_decompress(&[0xe0, 0x05, 0x00], 10).is_err(), "back reference before the start");
-        assert!(lzf_decompress(&[0x05, 1, 2], 6).is_err(), "truncated literal");
-    }
-
-    #[test]
     fn pcd_binary_compressed_matches_ascii() {
         let pts = [[1.0f32, 2.0, 3.0, 10.0], [-1.5, 0.25, 4.0, 200.0], [f32::NAN, 0.0, 0.0, 1.0]];
         let header = |data: &str| {
@@ -737,7 +459,7 @@ mod tests {
         assert_eq!(a.points, b.points);
         assert_eq!(b.points[1].intensity, 200.0);
         let e = parse_pcd(header("binary").as_bytes(), Path::new("c.pcd")).unwrap_err().to_string();
-        assert!(e.contains("c.pcd") && e.contains("binary data"), "{e}");
+        assert!(e.contains("c.pcd") && e.contains("Binary data ends or is bad at point 0 of 3"), "{e}");
     }
 
     #[test]
@@ -758,6 +480,21 @@ mod tests {
         }
         let cb = parse_ply(&b, Path::new("b.ply")).unwrap();
         assert_eq!(ca.points, cb.points);
+        let mut be = hdr("binary_big_endian").into_bytes();
+        for (p, i) in [([1f32, 2., 3.], 40u8), ([4., 5., 6.], 50)] {
+            for v in p {
+                be.extend_from_slice(&v.to_be_bytes());
+            }
+            be.push(i);
+        }
+        assert_eq!(parse_ply(&be, Path::new("be.ply")).unwrap().points, ca.points);
+        let e = parse_ply(
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n",
+            Path::new("x.ply"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("x.ply") && e.contains("needs x, y, z"), "{e}");
         assert_eq!(cb.points[1].intensity, 50.0);
     }
 
@@ -821,5 +558,41 @@ mod tests {
         std::fs::write(&cut, b"no mcap here").expect("write");
         let e = read_bag(&cut, 10, 0).expect_err("not MCAP").to_string();
         assert!(e.contains("run.mcap.part") && e.contains("not an MCAP file"), "{e}");
+    }
+
+    /// The colour images of a recording in either form: raw `/camera/image_raw` (older recordings) or
+    /// `/camera/image_raw/compressed`; a corrupt one is an error naming the file and the topic.
+    #[test]
+    fn read_bag_reads_raw_and_compressed_images() {
+        use msgs::{Codec, ImageEncoding, McapWriter, Stamp, topics};
+        let dir = tempfile::tempdir().expect("tempdir");
+        let img = Image::new(Stamp(5), "camera", 8, 4, ImageEncoding::Rgb8, (0..96).collect()).expect("size");
+        let write = |name: &str, codec: Option<Codec>, corrupt: bool| {
+            let path = dir.path().join(name);
+            let mut w = McapWriter::create(&path).expect("create");
+            let (raw, comp) =
+                (w.add(topics::CAMERA_IMAGE).expect("t"), w.add(topics::CAMERA_IMAGE_COMPRESSED).expect("t"));
+            for _ in 0..2 {
+                match codec {
+                    None => w.write(raw, img.stamp, &img.to_ros()).expect("write"),
+                    Some(c) => {
+                        let mut m = img.to_ros_compressed(c).expect("encodes");
+                        if corrupt {
+                            m.data.truncate(10);
+                        }
+                        w.write(comp, img.stamp, &m).expect("write")
+                    }
+                }
+            }
+            w.finish().expect("finish");
+            path
+        };
+        let raw = read_bag(&write("raw.mcap", None, false), 0, 10).expect("reads").images;
+        let png = read_bag(&write("png.mcap", Some(Codec::Png), false), 0, 10).expect("reads").images;
+        assert_eq!(raw.len(), 2);
+        assert_eq!(raw, png);
+        let e = read_bag(&write("bad.mcap", Some(Codec::Jpeg { quality: 90 }), true), 0, 10).expect_err("corrupt");
+        let e = e.to_string();
+        assert!(e.contains("bad.mcap") && e.contains(topics::CAMERA_IMAGE_COMPRESSED.name), "{e}");
     }
 }
