@@ -287,6 +287,54 @@ pub fn run(a: &ConfigArgs) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// The Foxglove layout names topics by string: a renamed topic would leave a panel silently empty.
+    #[test]
+    fn the_foxglove_layout_shows_only_topics_of_the_registry() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/foxglove/humanoid.json");
+        let layout: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let known: Vec<&str> = msgs::topics::ALL.iter().map(|t| t.name).collect();
+        let mut named = Vec::new();
+        for (id, panel) in layout["configById"].as_object().expect("configById") {
+            if let Some(t) = panel["topics"].as_object() {
+                named.extend(t.keys().map(|k| (id.clone(), k.clone())));
+            }
+            for key in ["topicPath", "imageTopic", "calibrationTopic"] {
+                for v in [&panel[key], &panel["imageMode"][key]] {
+                    if let Some(s) = v.as_str().filter(|s| !s.is_empty()) {
+                        named.push((id.clone(), s.split('.').next().unwrap().to_string()));
+                    }
+                }
+            }
+            for l in panel["layers"].as_object().into_iter().flat_map(|l| l.values()) {
+                for key in ["topic", "jointStatesTopic"] {
+                    if let Some(s) = l[key].as_str().filter(|s| !s.is_empty()) {
+                        named.push((id.clone(), s.to_string()));
+                    }
+                }
+            }
+            for p in panel["paths"].as_array().into_iter().flatten() {
+                named.push((id.clone(), p["value"].as_str().unwrap().split('.').next().unwrap().to_string()));
+            }
+        }
+        assert!(named.len() >= 15, "{named:?}");
+        for (panel, topic) in &named {
+            assert!(known.contains(&topic.as_str()), "{panel}: {topic} is not a topic of msgs::topics::ALL");
+        }
+        // Every panel of the tree is configured, and every configured panel is in the tree.
+        fn leaves(v: &serde_json::Value, out: &mut Vec<String>) {
+            match v {
+                serde_json::Value::String(s) => out.push(s.clone()),
+                v => ["first", "second"].iter().for_each(|k| leaves(&v[k], out)),
+            }
+        }
+        let mut tree = Vec::new();
+        leaves(&layout["layout"], &mut tree);
+        let mut ids: Vec<String> = layout["configById"].as_object().unwrap().keys().cloned().collect();
+        tree.sort();
+        ids.sort();
+        assert_eq!(tree, ids);
+    }
+
     #[test]
     fn every_file_of_the_config_folder_is_shipped() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");

@@ -559,10 +559,25 @@ fn gaussian_tracking_runs_beside_the_odometry() {
 
     let run_msgs = messages(&log);
     let bag_msgs = messages(&bag);
-    assert_eq!(on(&run_msgs, "/camera/image_raw").count(), on(&bag_msgs, "/camera/image_raw").count());
+    // Both keep their images as JPEG (the default of sim record and of the log).
+    let jpeg = msgs::topics::CAMERA_IMAGE_COMPRESSED.name;
+    assert!(on(&bag_msgs, jpeg).count() > 0, "the recording's images are compressed");
+    assert_eq!(on(&run_msgs, jpeg).count(), on(&bag_msgs, jpeg).count());
     let tracked: Vec<geometry_msgs::PoseStamped> =
         on(&run_msgs, "/gs/camera_pose").map(|m| m.decode().unwrap()).collect();
     assert_eq!(tracked.len() as u64, frames, "one pose per mapped image");
+    // What a viewer shows: the map's coloured centres about once a second, and the robot model.
+    let previews: Vec<sensor_msgs::PointCloud2> =
+        on(&run_msgs, msgs::topics::GS_PREVIEW.name).map(|m| m.decode().unwrap()).collect();
+    assert!(!previews.is_empty() && previews.len() as u64 <= frames, "{} previews", previews.len());
+    let last = previews.last().unwrap();
+    let fields: Vec<&str> = last.fields.iter().map(|f| f.name.as_str()).collect();
+    assert_eq!(fields, ["x", "y", "z", "rgb"]);
+    assert!(last.width > 500 && last.data.len() == 16 * last.width as usize, "{} points", last.width);
+    let urdf: Vec<msgs::ros::std_msgs::String> =
+        on(&run_msgs, msgs::topics::ROBOT_DESCRIPTION.name).map(|m| m.decode().unwrap()).collect();
+    assert_eq!(urdf.len(), 1);
+    assert!(urdf[0].data.contains("<robot") && urdf[0].data.contains("l_knee_pitch"), "the URDF");
 
     // The true camera: the recording's base pose times the head chain at the recorded head joints.
     let model = kinematics::RobotModel::load(&humanoid_tests::workspace_root().join("config/robot.toml")).unwrap();

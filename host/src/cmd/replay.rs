@@ -95,15 +95,11 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
         }
     }
     if let Some(path) = &args.tum {
-        let mut text = String::new();
-        for o in &replayed {
-            let (p, q) = (&o.pose.pose.position, &o.pose.pose.orientation);
-            let t = msgs::Stamp::from_ros(o.header.stamp).as_secs_f64();
-            text.push_str(&format!("{t:.9} {} {} {} {} {} {} {}\n", p.x, p.y, p.z, q.x, q.y, q.z, q.w));
-        }
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+        let poses: Vec<_> = replayed
+            .iter()
+            .map(|o| (msgs::Stamp::from_ros(o.header.stamp), msgs::convert::pose_from_ros(&o.pose.pose)))
+            .collect();
+        slam::eval::traj::write_tum(path, &poses)?;
     }
     let s = ReplaySummary {
         imu_samples: imu_n,

@@ -18,7 +18,7 @@ use anyhow::{Context, Result};
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 use kinematics::RobotModel;
 use msgs::convert::{header, pose_to_ros};
-use msgs::ros::geometry_msgs as gm;
+use msgs::ros::{geometry_msgs as gm, sensor_msgs};
 use msgs::{Stamp, Trajectory};
 use nalgebra::{Isometry3, Point3};
 use slam::gs::{Frame, GsConfig, GsSlam, PinholeCamera, PipelineOptions, Renderer, project_depth, rectify_rgb};
@@ -101,7 +101,20 @@ impl GsThread {
     }
 }
 
-/// Starts the map thread; `publish` gets each tracked camera pose (in `odom`).
+/// What the map thread hands out.
+pub enum GsOut {
+    /// Each tracked camera pose (in `odom`).
+    Pose(Stamp, gm::PoseStamped),
+    /// The map's centres with colour, for viewers (`topics::GS_PREVIEW`), at most every [`PREVIEW_EVERY_S`].
+    Preview(Stamp, sensor_msgs::PointCloud2),
+}
+
+/// Seconds of the images' time between two previews of the map.
+pub const PREVIEW_EVERY_S: f64 = 1.0;
+/// Most centres in one preview (every n-th Gaussian beyond it): ≈ 320 kB a message.
+pub const PREVIEW_POINTS: usize = 20_000;
+
+/// Starts the map thread; `publish` gets each tracked camera pose and the map's previews.
 #[allow(clippy::too_many_arguments)]
 pub fn start(
     model: &RobotModel,
@@ -112,7 +125,7 @@ pub fn start(
     holdout_every: u32,
     map_out: Option<PathBuf>,
     blocking: bool,
-    publish: impl FnMut(Stamp, gm::PoseStamped) + Send + 'static,
+    publish: impl FnMut(GsOut) + Send + 'static,
 ) -> Result<(GsPlacer, GsThread)> {
     let cfg = match cfg {
         // slam::gs's errors name the file and the key.
@@ -239,6 +252,13 @@ impl GsPlacer {
     }
 }
 
+/// Every n-th centre of the map, at most [`PREVIEW_POINTS`], with its colour.
+fn preview(g: &slam::gs::model::Gaussians, stamp: Stamp) -> sensor_msgs::PointCloud2 {
+    let stride = g.len().div_ceil(PREVIEW_POINTS).max(1);
+    let points: Vec<_> = (0..g.len()).step_by(stride).map(|i| (g.means[i], g.colors[i])).collect();
+    msgs::convert::coloured_points_to_pointcloud2(stamp, msgs::frames::ODOM, &points)
+}
+
 fn mean(v: &[f64]) -> f64 {
     if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
 }
@@ -248,13 +268,14 @@ fn map_thread(
     rx: Receiver<Job>,
     map_out: Option<PathBuf>,
     holdout_every: usize,
-    mut publish: impl FnMut(Stamp, gm::PoseStamped),
+    mut publish: impl FnMut(GsOut),
 ) -> Result<GsSummary> {
     // A live run maps every image unless asked to hold some out for scoring.
     let opts = PipelineOptions { holdout_every, ..PipelineOptions::default() };
     let mut slam: Option<GsSlam> = None;
     let (mut track_ms, mut map_ms, mut corr_m, mut corr_deg) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut frames = 0u64;
+    let mut last_preview: Option<Stamp> = None;
     for job in rx.iter() {
         let s = slam.get_or_insert_with(|| GsSlam::new(cfg.clone(), opts.clone(), Renderer::new(job.frame.camera)));
         let rep = s.process(&job.frame, &job.prior_t_odom_camera);
@@ -267,10 +288,14 @@ fn map_thread(
         }
         map_ms.push(rep.ms_mapping);
         let stamp = Stamp(rep.stamp_ns);
-        publish(
+        publish(GsOut::Pose(
             stamp,
             gm::PoseStamped { header: header(stamp, msgs::frames::ODOM), pose: pose_to_ros(&rep.t_world_camera) },
-        );
+        ));
+        if last_preview.is_none_or(|t| (stamp.0 - t.0) as f64 * 1e-9 >= PREVIEW_EVERY_S) {
+            last_preview = Some(stamp);
+            publish(GsOut::Preview(stamp, preview(&s.mapper.gaussians, stamp)));
+        }
     }
     // The map that is written or scored gets the same final refinement over its keyframes as `humanoid slam map`'s.
     let mut ms_final_refine = 0.0;

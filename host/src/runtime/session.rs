@@ -235,8 +235,8 @@ fn start_sensors(
                             SensorEvent::Imu(back)
                         }
                         SensorEvent::Camera(c) => {
+                            out.log.write_image(&c.image);
                             let image = c.image.to_ros();
-                            out.log(topics::CAMERA_IMAGE, c.image.stamp, &image);
                             let info = c.intrinsics.to_camera_info(c.image.stamp, &c.image.frame_id);
                             out.log(topics::CAMERA_INFO, c.image.stamp, &info);
                             if let Some(d) = &c.depth {
@@ -505,9 +505,12 @@ pub fn run(mut opts: RunOptions) -> Result<RunOutput> {
                     cfg.gs.holdout_every,
                     cfg.gs.map_out.as_deref().map(|p| cfg.output_path(p)),
                     simulated,
-                    move |stamp, pose| {
-                        o.log(topics::GS_CAMERA_POSE, stamp, &pose);
-                        o.ros.send(RosOut::GsPose(pose));
+                    move |m| match m {
+                        gaussian::GsOut::Pose(stamp, pose) => {
+                            o.log(topics::GS_CAMERA_POSE, stamp, &pose);
+                            o.ros.send(RosOut::GsPose(pose));
+                        }
+                        gaussian::GsOut::Preview(stamp, cloud) => o.log(topics::GS_PREVIEW, stamp, &cloud),
                     },
                 )?;
                 threads.gs = Some(thread);
@@ -548,6 +551,8 @@ pub fn run(mut opts: RunOptions) -> Result<RunOutput> {
     };
     out.log(topics::TF_STATIC, t0, &statics);
     out.ros.send(RosOut::TfStatic(statics));
+    // The model for the viewers' robot display (Foxglove's URDF layer, RViz's RobotModel read it from here).
+    out.log(topics::ROBOT_DESCRIPTION, t0, &std_msgs::String { data: model.to_urdf() });
     let bracket_msg = tf(t0, frames::HEAD, frames::CAMERA, &bracket.get());
     out.log(topics::CALIB_HEAD_CAMERA, t0, &bracket_msg);
     out.ros.send(RosOut::CalibBracket(bracket_msg));
@@ -1017,6 +1022,7 @@ fn start_log(
         path,
         cfg.log.chunk_kib * 1024,
         std::time::Duration::from_secs_f64(cfg.log.flush_interval_s),
+        cfg.log.image_format.codec(cfg.log.jpeg_quality),
         attachments,
         metadata,
     )
