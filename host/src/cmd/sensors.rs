@@ -757,19 +757,9 @@ fn sim(config: Option<&Path>, o: SimOptions, (lf, imf): (LivoxFaults, N100Faults
             None => (standing, JointVector::ZERO),
         };
         if let Some(w) = &mut truth {
-            let (p, r) = (t_world_base.translation.vector, t_world_base.rotation);
-            writeln!(
-                w,
-                "{:.6} {:.6} {:.6} {:.6} {:.8} {:.8} {:.8} {:.8}",
-                epoch + t,
-                p.x,
-                p.y,
-                p.z,
-                r.i,
-                r.j,
-                r.k,
-                r.w
-            )?;
+            // One line at a time through the one TUM writer (the file grows while the twin runs).
+            let line = slam::eval::traj::format_tum(&[(Stamp::from_secs_f64(epoch + t), t_world_base)]);
+            w.write_all(line.as_bytes())?;
         }
         let _ = pose_tx.send(PoseSample { stamp: Stamp::from_secs_f64(t), t_world_base, joints: q, imu: Vec::new() });
         k += 1;
