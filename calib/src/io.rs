@@ -23,14 +23,14 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>, CalibError> {
     std::fs::read(path).map_err(|source| CalibError::Io { path: path.to_path_buf(), source })
 }
 
-/// Reads a cloud by extension: `.pcd` or `.ply`.
+/// Reads a cloud by extension: `.pcd`, `.ply` or KITTI's Velodyne `.bin`.
 pub fn read_cloud(path: &Path) -> Result<Cloud, CalibError> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let bytes = read_bytes(path)?;
     match ext.as_str() {
-        "pcd" => parse_pcd(&bytes, path),
-        "ply" => parse_ply(&bytes, path),
-        other => Err(fmt_err(path, format!("unknown cloud extension {other:?} (want .pcd or .ply)"))),
+        "pcd" => parse_pcd(&read_bytes(path)?, path),
+        "ply" => parse_ply(&read_bytes(path)?, path),
+        "bin" => crate::kitti::read_velodyne_bin(path),
+        other => Err(fmt_err(path, format!("unknown cloud extension {other:?} (want .pcd, .ply or KITTI's .bin)"))),
     }
 }
 

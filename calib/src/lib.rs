@@ -18,6 +18,7 @@ pub mod dense;
 pub mod edges2d;
 pub mod features;
 pub mod io;
+pub mod kitti;
 pub mod online;
 pub mod overlay;
 pub mod plane;

@@ -225,6 +225,20 @@ fn an_initial_guess_that_sees_nothing_is_refused() {
     );
 }
 
+/// A KITTI raw drive as the input: a frame or camera it does not have, or a folder that is not a drive, is refused
+/// by name and keeps the old calibration file.
+#[test]
+fn kitti_inputs_that_do_not_exist_are_refused_by_name() {
+    let f = files();
+    let drive = humanoid_tests::shared_dir().join("data/kitti_raw_2011_09_26_drive_0009/2011_09_26");
+    let d = drive.to_string_lossy().into_owned();
+    let init = p(f, "init.yaml");
+    assert_refused(&["--kitti", &d, "--frame", "13", "--init", &init], "frame 13, it has 13 (0..=12)");
+    assert_refused(&["--kitti", &d, "--camera", "1", "--init", &init], "2 (left) and 3 (right)");
+    assert_refused(&["--kitti", "/nonexistent", "--init", &init], "not a KITTI raw drive");
+    assert_refused(&["--kitti", &d, "--intrinsics", &p(f, "cam.yaml"), "--init", &init], "--intrinsics");
+}
+
 #[test]
 fn unreadable_inputs_name_the_file() {
     let f = files();

@@ -23,13 +23,24 @@ enum CalibCommand {
 #[derive(Debug, Args)]
 pub struct LidarCameraArgs {
     /// Dense cloud in the LiDAR frame: PCD (ascii, binary, binary_compressed) or PLY, with x y z [intensity].
-    #[arg(long, conflicts_with = "bag", required_unless_present = "bag")]
+    #[arg(long, conflicts_with_all = ["bag", "kitti"], required_unless_present_any = ["bag", "kitti"])]
     cloud: Option<PathBuf>,
     /// An MCAP recording (a cut one is read up to its damage): full LiDAR frames (/livox/lidar, an older
     /// recording's /lidar/points; the first --frames, static sensor), /camera/image_raw/compressed (or raw),
     /// /camera/camera_info.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "kitti")]
     bag: Option<PathBuf>,
+    /// A KITTI raw drive (`<date>/<date>_drive_NNNN_sync`, or its date folder holding one drive): the Velodyne scan
+    /// and rectified image of --frame, the camera model from the day's calibration files. The JSON then also says
+    /// how far the result is from the dataset's own calibration (a per-day reference, not a survey).
+    #[arg(long, conflicts_with_all = ["intrinsics", "image"])]
+    kitti: Option<PathBuf>,
+    /// With --kitti: which frame (its position in the drive, from 0).
+    #[arg(long, default_value_t = 0, requires = "kitti")]
+    frame: usize,
+    /// With --kitti: the colour camera, 2 (left) or 3 (right).
+    #[arg(long, default_value_t = 2, requires = "kitti")]
+    camera: u8,
     /// LiDAR frames to accumulate from --bag (a Mid-70 needs seconds: 20 frames = 2 s).
     #[arg(long, default_value_t = 20)]
     frames: usize,
@@ -100,7 +111,14 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     );
     bar.set_message("reading inputs");
     let init = io::read_extrinsic(&a.init).context("--init")?;
-    let (cloud, image, intrinsics) = if let Some(bag) = &a.bag {
+    let mut reference = None;
+    let (cloud, image, intrinsics) = if let Some(dir) = &a.kitti {
+        let drive = calib::kitti::KittiDrive::open(dir).context("--kitti")?;
+        let cam = drive.camera(a.camera).context("--camera")?;
+        let (cloud, image) = drive.frame(a.frame, a.camera).context("--frame")?;
+        reference = Some(cam.reference_t_camera_lidar);
+        (cloud, image, cam.intrinsics)
+    } else if let Some(bag) = &a.bag {
         let data =
             io::read_bag(bag, a.frames.max(1), usize::MAX).with_context(|| format!("--bag {}", bag.display()))?;
         if data.lidar.is_empty() {
@@ -195,6 +213,11 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         strans[2]
     );
     io::write_atomic(&a.out, io::extrinsic_yaml(&r.t_camera_lidar, &comment).as_bytes()).context("--out")?;
+    // Against the dataset's calibration, where the input has one (--kitti).
+    let off_reference = reference.map(|t: nalgebra::Isometry3<f64>| {
+        let d = t.inverse() * r.t_camera_lidar;
+        (d.rotation.angle().to_degrees(), (r.t_camera_lidar.translation.vector - t.translation.vector).norm())
+    });
     if a.json {
         let v = r.t_camera_lidar.translation.vector;
         let q = r.t_camera_lidar.rotation.quaternion();
@@ -222,6 +245,7 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
             "intensity": with_intensity,
             "t_camera_lidar": {"translation": [v.x, v.y, v.z], "rotation": [q.i, q.j, q.k, q.w]},
             "out": a.out,
+            "reference": off_reference.map(|(deg, m)| serde_json::json!({"rotation_error_deg": deg, "translation_error_m": m})),
         });
         println!("{j}");
     } else {
@@ -251,6 +275,9 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
             r.seconds,
             a.out.display()
         );
+        if let Some((deg, m)) = off_reference {
+            println!("from the dataset's calibration: {deg:.3}° and {m:.4} m");
+        }
     }
     Ok(())
 }
