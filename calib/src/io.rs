@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::CalibError;
 use crate::cloud::Cloud;
 
-fn fmt_err(path: &Path, reason: impl Into<String>) -> CalibError {
+pub(crate) fn fmt_err(path: &Path, reason: impl Into<String>) -> CalibError {
     CalibError::Format { path: path.to_path_buf(), reason: reason.into() }
 }
 

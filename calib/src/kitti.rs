@@ -12,11 +12,7 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vect
 
 use crate::CalibError;
 use crate::cloud::Cloud;
-use crate::io::read_image;
-
-fn fmt_err(path: &Path, reason: impl Into<String>) -> CalibError {
-    CalibError::Format { path: path.to_path_buf(), reason: reason.into() }
-}
+use crate::io::{fmt_err, read_image};
 
 /// Reads a KITTI Velodyne scan: little-endian float32 `x y z reflectance` per point (reflectance 0–1 as KITTI
 /// gives it); points with a non-finite coordinate are left out.

@@ -421,6 +421,44 @@ pub fn colour_bar(area: &Area, label: &str, (lo, hi): (f64, f64), colour: &dyn F
 
 /// An RGB image as a chart in its pixel coordinates (u right, v down, origin top left): the image is resampled to
 /// the plot area, so the axes read the image's own pixels. The returned chart takes further marks in `(u, v)`.
+/// The x–y chart the pictures share: its ranges, a light grid, the axes named in their units, the shared fonts;
+/// `labels` are the pixels kept for the x and y tick labels.
+pub fn xy_chart<'b>(
+    area: &Area<'b>,
+    caption: Option<&str>,
+    (x_desc, x): (&str, (f64, f64)),
+    (y_desc, y): (&str, (f64, f64)),
+    margin: u32,
+    labels: (u32, u32),
+) -> Result<
+    ChartContext<
+        'b,
+        BitMapBackend<'b>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+> {
+    let mut b = ChartBuilder::on(area);
+    if let Some(c) = caption {
+        b.caption(c, ("sans-serif", AXIS + 2));
+    }
+    let mut chart = b
+        .margin(margin)
+        .x_label_area_size(labels.0)
+        .y_label_area_size(labels.1)
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .light_line_style(RGBColor(246, 246, 246))
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .axis_desc_style(("sans-serif", AXIS))
+        .label_style(("sans-serif", TICKS))
+        .draw()
+        .map_err(err)?;
+    Ok(chart)
+}
+
 pub fn image_chart<'a>(
     area: &Area<'a>,
     caption: &str,

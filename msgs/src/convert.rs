@@ -360,9 +360,8 @@ impl Image {
 impl Image {
     /// The image as a `sensor_msgs/CompressedImage` (rgb8 and mono8 only: depth has no lossless 8-bit form), with
     /// image_transport's `format` string, e.g. `"rgb8; jpeg compressed bgr8"`.
-    // Inline, so the (generic) encoder is compiled in the caller's crate: the simulator's is optimised in a debug
-    // build, where msgs's is not (JPEG 53 ms a 640×480 frame there, 7 ms optimised).
-    #[inline]
+    // The encoder is generic and compiles here: msgs is optimised in dev and test builds too (Cargo.toml), since
+    // unoptimised JPEG takes ≈50 ms a 640×480 frame (7 ms optimised).
     pub fn to_ros_compressed(&self, codec: Codec) -> Result<sm::CompressedImage, MsgsError> {
         use image::ImageEncoder;
         let (colour, after) = match self.encoding {
@@ -395,6 +394,22 @@ impl Image {
         };
         r.map_err(|e| MsgsError::CompressedImage { format: format.clone(), stamp: self.stamp, reason: e.to_string() })?;
         Ok(sm::CompressedImage { header: header(self.stamp, &self.frame_id), format, data })
+    }
+
+    /// The colour image as a log or recording holds it: a `CompressedImage` with `codec`, the raw `Image` without;
+    /// its topic and CDR payload.
+    pub fn to_colour_cdr(&self, codec: Option<Codec>) -> Result<(&'static str, Vec<u8>), MsgsError> {
+        use crate::ros::RosMessage;
+        let cdr = |r: Result<Vec<u8>, crate::cdr::CdrError>, type_name| {
+            r.map_err(|source| MsgsError::Cdr { type_name, source })
+        };
+        Ok(match codec {
+            Some(c) => (
+                crate::topics::CAMERA_IMAGE_COMPRESSED.name,
+                cdr(self.to_ros_compressed(c)?.to_cdr(), sm::CompressedImage::NAME)?,
+            ),
+            None => (crate::topics::CAMERA_IMAGE.name, cdr(self.to_ros().to_cdr(), sm::Image::NAME)?),
+        })
     }
 
     /// Reads a JPEG or PNG `sensor_msgs/CompressedImage` (the codec from `format`, else from the data's magic

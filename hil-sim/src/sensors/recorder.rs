@@ -23,7 +23,6 @@ use std::io::{Seek, Write};
 use std::sync::mpsc;
 
 use kinematics::{Joint, RobotModel};
-use msgs::Codec;
 use msgs::ImageEncoding::Rgb8;
 use msgs::convert::odometry;
 use msgs::ros::tf2_msgs;
@@ -71,17 +70,6 @@ struct Outgoing {
 
 fn enc<M: RosMessage>(m: &M) -> Result<Vec<u8>, SensorError> {
     m.to_cdr().map_err(|source| SensorError::Msgs(MsgsError::Cdr { type_name: M::NAME, source }))
-}
-
-/// The colour image's CDR payload, compressed with `codec` (`None`: raw). Not generic and not inlined, so the
-/// encoder is compiled here (optimised even in a debug build), not in the caller of the generic [`record`]:
-/// unoptimised, JPEG takes ≈50 ms a 640×480 frame.
-#[inline(never)]
-fn image_payload(img: &Image, codec: Option<Codec>) -> Result<Vec<u8>, SensorError> {
-    match codec {
-        Some(c) => enc(&img.to_ros_compressed(c)?),
-        None => enc(&img.to_ros()),
-    }
 }
 
 fn ns_at(i: u64, rate_hz: f64) -> i64 {
@@ -205,7 +193,7 @@ pub fn record<W: Write + Seek + Send>(
                                 // Compressed here, beside the LiDAR scan, rather than on the writer's thread.
                                 let (cw, chh) = (cfg.camera.width, cfg.camera.height);
                                 let img = Image::new(start.add_nanos(ns), frames::CAMERA, cw, chh, Rgb8, frame.rgb)?;
-                                Ok((ns, image_payload(&img, codec)?, frame.depth))
+                                Ok((ns, img.to_colour_cdr(codec)?.1, frame.depth))
                             })
                             .collect::<Result<Vec<_>, SensorError>>()
                     },

@@ -404,22 +404,8 @@ fn plot_trajectory(
         let (label_x, label_y, margin) = (50u32, 80u32, 12u32);
         let (w, h) = top.dim_in_pixel();
         let (xr, yr) = plot::equal_aspect(xr, yr, (w - label_y - 2 * margin, h - label_x - 2 * margin - 30));
-        let mut chart = ChartBuilder::on(&top)
-            .caption("from above", ("sans-serif", plot::AXIS + 2))
-            .margin(margin)
-            .x_label_area_size(label_x)
-            .y_label_area_size(label_y)
-            .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .light_line_style(RGBColor(246, 246, 246))
-            .x_desc("x [m]")
-            .y_desc("y [m]")
-            .axis_desc_style(("sans-serif", plot::AXIS))
-            .label_style(("sans-serif", plot::TICKS))
-            .draw()
-            .map_err(err)?;
+        let mut chart =
+            plot::xy_chart(&top, Some("from above"), ("x [m]", xr), ("y [m]", yr), margin, (label_x, label_y))?;
         chart.draw_series(LineSeries::new(truth_xy.iter().copied(), c::DARK.stroke_width(2))).map_err(err)?;
         chart.draw_series(LineSeries::new(est_xy.iter().copied(), c::LEFT.stroke_width(2))).map_err(err)?;
         chart.draw_series(degen_xy.iter().map(|p| Cross::new(*p, 6, c::RED.stroke_width(2)))).map_err(err)?;
@@ -437,22 +423,14 @@ fn plot_trajectory(
         }
         let t_end = errors.last().map_or(1.0, |e| e.0).max(1e-3);
         let e_max = errors.iter().map(|e| e.1).fold(0.0f64, f64::max).max(0.1) * 1.1;
-        let mut chart = ChartBuilder::on(&right)
-            .caption("position error after alignment", ("sans-serif", plot::AXIS + 2))
-            .margin(margin)
-            .x_label_area_size(label_x)
-            .y_label_area_size(label_y)
-            .build_cartesian_2d(0.0..t_end, 0.0..e_max)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .light_line_style(RGBColor(246, 246, 246))
-            .x_desc("time since the first pose [s]")
-            .y_desc("position error [cm]")
-            .axis_desc_style(("sans-serif", plot::AXIS))
-            .label_style(("sans-serif", plot::TICKS))
-            .draw()
-            .map_err(err)?;
+        let mut chart = plot::xy_chart(
+            &right,
+            Some("position error after alignment"),
+            ("time since the first pose [s]", (0.0, t_end)),
+            ("position error [cm]", (0.0, e_max)),
+            margin,
+            (label_x, label_y),
+        )?;
         chart.draw_series(LineSeries::new(errors.iter().map(|e| (e.0, e.1)), c::RIGHT.stroke_width(2))).map_err(err)?;
         chart
             .draw_series(errors.iter().filter(|e| e.2).map(|e| Cross::new((e.0, e.1), 6, c::RED.stroke_width(2))))

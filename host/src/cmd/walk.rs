@@ -793,22 +793,14 @@ fn write_plot(path: &std::path::Path, title: &str, walker: &GaitSource, records:
         }
         plot::legend(&top_legend, &entries)?;
 
-        let mut chart = ChartBuilder::on(&top)
-            .caption("from above", ("sans-serif", plot::AXIS + 2))
-            .margin(margin)
-            .x_label_area_size(label_x)
-            .y_label_area_size(label_y)
-            .build_cartesian_2d(x_range.0..x_range.1, y_range.0..y_range.1)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .light_line_style(RGBColor(246, 246, 246))
-            .x_desc("x, forward [m]")
-            .y_desc("y, left [m]")
-            .axis_desc_style(("sans-serif", plot::AXIS))
-            .label_style(("sans-serif", plot::TICKS))
-            .draw()
-            .map_err(err)?;
+        let mut chart = plot::xy_chart(
+            &top,
+            Some("from above"),
+            ("x, forward [m]", x_range),
+            ("y, left [m]", y_range),
+            margin,
+            (label_x, label_y),
+        )?;
         for &(side, f) in &feet {
             let (fill, stroke) = if side == 0 { (c::LEFT_LIGHT, c::LEFT) } else { (c::RIGHT_LIGHT, c::RIGHT) };
             let corners = [(f.x - half.x, f.y - half.y), (f.x + half.x, f.y + half.y)];
@@ -847,21 +839,14 @@ fn write_plot(path: &std::path::Path, title: &str, walker: &GaitSource, records:
             // The multibody ZMP widens it by up to 3 cm (beyond: a spike, clipped).
             let near = zmp.iter().map(v).filter(|z| *z > range.0 - 0.03 && *z < range.1 + 0.03);
             let range = near.fold(range, |(a, b), z| (a.min(z - 0.005), b.max(z + 0.005)));
-            let mut chart = ChartBuilder::on(area)
-                .margin(margin)
-                .x_label_area_size(label_x)
-                .y_label_area_size(label_y)
-                .build_cartesian_2d(g0.t..t_end, range.0..range.1)
-                .map_err(err)?;
-            chart
-                .configure_mesh()
-                .light_line_style(RGBColor(246, 246, 246))
-                .x_desc("walk time [s]")
-                .y_desc(name)
-                .axis_desc_style(("sans-serif", plot::AXIS))
-                .label_style(("sans-serif", plot::TICKS))
-                .draw()
-                .map_err(err)?;
+            let mut chart = plot::xy_chart(
+                area,
+                None,
+                ("walk time [s]", (g0.t, t_end)),
+                (name, range),
+                margin,
+                (label_x, label_y),
+            )?;
             chart
                 .draw_series(phases.iter().map(|&(s, a, b)| {
                     let fill = match s {

@@ -172,18 +172,6 @@ pub fn part_path(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// The image's topic and payload in the log's format.
-fn image_payload(image: &Image, codec: Option<Codec>) -> Result<(&'static str, Vec<u8>), String> {
-    let (topic, payload) = match codec {
-        Some(c) => {
-            let m = image.to_ros_compressed(c).map_err(|e| e.to_string())?;
-            (topics::CAMERA_IMAGE_COMPRESSED.name, m.to_cdr())
-        }
-        None => (topics::CAMERA_IMAGE.name, image.to_ros().to_cdr()),
-    };
-    Ok((topic, payload.map_err(|e| e.to_string())?))
-}
-
 fn run(
     mut w: McapWriter<File>,
     ids: HashMap<&'static str, u16>,
@@ -216,7 +204,7 @@ fn run(
                 }
             }
             Some(Item::Image(image, queued)) => {
-                let encoded = image_payload(&image, images);
+                let encoded = image.to_colour_cdr(images);
                 queued.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
                 match encoded {
                     Ok((topic, payload)) => {
