@@ -347,6 +347,26 @@ pub struct DenseConfig {
     pub starts: usize,
     pub agree_deg: f64,
     pub agree_m: f64,
+    /// With several frames (each scan with its own image) the translation is searched too, along every camera
+    /// axis; an axis whose leave-one-frame-out spread exceeds `max_translation_sigma_m` is reported unobservable
+    /// and keeps the guess's value.
+    pub multi_frame_translation: bool,
+    pub max_translation_sigma_m: f64,
+    /// ... and whose score falls by less than `min_translation_sharpness` of its value over ±`translation_probe_m`
+    /// (the rotation re-optimised) is not fixed by the data either.
+    pub translation_probe_m: f64,
+    pub min_translation_sharpness: f64,
+    /// The basin test for `converged` (besides a strict peak and agreeing starts): the two halves of the points
+    /// (every other point), each searched from the result on the finest map, must end within
+    /// `holdout_agree_deg`/`holdout_agree_m` of it; the score must fall by ≥ `min_sharpness` of its value
+    /// `sharpness_probe_deg` away about every camera axis; and the result must lie within
+    /// `init_sigma_deg`/`init_sigma_m` × 3 of the guess (its stated uncertainty).
+    pub holdout_agree_deg: f64,
+    pub holdout_agree_m: f64,
+    pub min_sharpness: f64,
+    pub sharpness_probe_deg: f64,
+    pub init_sigma_deg: f64,
+    pub init_sigma_m: f64,
 }
 
 impl Default for DenseConfig {
@@ -384,6 +404,16 @@ impl Default for DenseConfig {
             starts: 5,
             agree_deg: 0.1,
             agree_m: 0.01,
+            multi_frame_translation: true,
+            max_translation_sigma_m: 0.03,
+            translation_probe_m: 0.05,
+            min_translation_sharpness: 0.01,
+            holdout_agree_deg: 0.3,
+            holdout_agree_m: 0.05,
+            min_sharpness: 0.05,
+            sharpness_probe_deg: 1.0,
+            init_sigma_deg: 3.0,
+            init_sigma_m: 0.1,
         }
     }
 }
@@ -486,10 +516,19 @@ impl CalibConfig {
         pos("dense.intensity_scale", d.intensity_scale)?;
         pos("dense.agree_deg", d.agree_deg)?;
         pos("dense.agree_m", d.agree_m)?;
+        pos("dense.max_translation_sigma_m", d.max_translation_sigma_m)?;
+        pos("dense.translation_probe_m", d.translation_probe_m)?;
+        pos("dense.holdout_agree_deg", d.holdout_agree_deg)?;
+        pos("dense.holdout_agree_m", d.holdout_agree_m)?;
+        pos("dense.sharpness_probe_deg", d.sharpness_probe_deg)?;
+        pos("dense.init_sigma_deg", d.init_sigma_deg)?;
+        pos("dense.init_sigma_m", d.init_sigma_m)?;
         let nonneg = |key: &str, v: f64| -> Result<(), CalibError> {
             if v.is_finite() && v >= 0.0 { Ok(()) } else { Err(err(key, format!("{v} must be >= 0"))) }
         };
         nonneg("dense.min_jump_m", d.min_jump_m)?;
+        nonneg("dense.min_sharpness", d.min_sharpness)?;
+        nonneg("dense.min_translation_sharpness", d.min_translation_sharpness)?;
         nonneg("dense.intensity_weight", d.intensity_weight)?;
         nonneg("dense.blur_px", d.blur_px)?;
         nonneg("dense.background_reach", d.background_reach)?;

@@ -247,11 +247,29 @@ pub struct DenseOutcome {
     pub moves: usize,
 }
 
-/// The search state shared by the starts: the points in reach of the image and the maps per level.
-pub struct DenseProblem<'a> {
+/// The map of one level. The reach `1/(1−γ')` is capped at a twelfth of the image's short side: a reach made for
+/// a 1200-row image would blur a 375-row one (KITTI's) across its height, and its background window would be
+/// larger than the image, so the coarse levels would pull the points off instead of towards the edges.
+fn frame_map(image: &DenseImage, cfg: &DenseConfig, decay: f64) -> Vec<f32> {
+    let short = image.width.min(image.height) as f64;
+    let reach = (1.0 / (1.0 - decay).max(1e-3)).min((short / 12.0).max(2.0));
+    let r = (cfg.background_reach * reach).round() as usize;
+    image.idt_contrast(cfg.alpha, 1.0 - 1.0 / reach, r)
+}
+
+/// One frame's share of the score: its points in reach of its image, and its image's maps per level.
+pub struct DenseFrame {
     pub points: Vec<DensePoint>,
+    // Shared with the subsets of the basin test (the maps are the large part).
+    maps: std::sync::Arc<Vec<Vec<f32>>>,
+}
+
+/// The search state shared by the starts: per frame (one for a single scan; several scans, each with its own
+/// image, for one extrinsic) the points in reach of the image and the maps per level. The score is summed over
+/// the frames, so structure that lines up in every frame outvotes what lines up in one by chance.
+pub struct DenseProblem<'a> {
+    pub frames: Vec<DenseFrame>,
     pub proj: Projector,
-    maps: Vec<Vec<f32>>,
     width: usize,
     cfg: &'a DenseConfig,
 }
@@ -265,22 +283,108 @@ impl<'a> DenseProblem<'a> {
         around: &Isometry3<f64>,
         cfg: &'a DenseConfig,
     ) -> DenseProblem<'a> {
+        DenseProblem::multi(&[(points, image)], cam, around, cfg)
+    }
+
+    /// Several frames of one rig (the same camera model, each scan with its own image).
+    pub fn multi(
+        frames: &[(&[DensePoint], &DenseImage)],
+        cam: &CameraIntrinsics,
+        around: &Isometry3<f64>,
+        cfg: &'a DenseConfig,
+    ) -> DenseProblem<'a> {
         let proj = Projector::new(cam);
         let margin = -0.1 * cam.width.max(cam.height) as f64;
-        let points: Vec<DensePoint> = points
+        let frames = frames
             .iter()
-            .filter(|d| proj.project(&(around * d.p).coords).is_some_and(|uv| proj.inside(&uv, margin)))
-            .copied()
-            .collect();
-        let maps = cfg
-            .levels
-            .iter()
-            .map(|l| {
-                let r = (cfg.background_reach * 1.0 / (1.0 - l.decay).max(1e-3)).round() as usize;
-                image.idt_contrast(cfg.alpha, l.decay, r)
+            .map(|(points, image)| {
+                let points: Vec<DensePoint> = points
+                    .iter()
+                    .filter(|d| proj.project(&(around * d.p).coords).is_some_and(|uv| proj.inside(&uv, margin)))
+                    .copied()
+                    .collect();
+                let maps = cfg.levels.iter().map(|l| frame_map(image, cfg, l.decay)).collect();
+                DenseFrame { points, maps: std::sync::Arc::new(maps) }
             })
             .collect();
-        DenseProblem { points, proj, maps, width: image.width, cfg }
+        DenseProblem { frames, proj, width: cam.width as usize, cfg }
+    }
+
+    /// The same problem on a subset of the points (`keep(frame, point)`), sharing the maps; for the basin test's
+    /// held-out halves and the leave-one-frame-out spread.
+    pub fn subset(&self, keep: impl Fn(usize, usize) -> bool) -> DenseProblem<'a> {
+        let frames = self
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(f, fr)| DenseFrame {
+                points: fr.points.iter().enumerate().filter(|(i, _)| keep(f, *i)).map(|(_, p)| *p).collect(),
+                maps: fr.maps.clone(),
+            })
+            .collect();
+        DenseProblem {
+            frames,
+            proj: Projector { c: self.proj.c, max_r2: self.proj.max_r2 },
+            width: self.width,
+            cfg: self.cfg,
+        }
+    }
+
+    /// How much the score falls `deg` away about each camera axis (both ways, the smaller fall), as a share of
+    /// the score at `t`, on the finest map: a peak that stands out, not a plateau.
+    pub fn sharpness(&self, t: &Isometry3<f64>, deg: f64) -> [f64; 3] {
+        let last = self.levels().saturating_sub(1);
+        let s0 = self.level_score(t, last);
+        let mut out = [0.0; 3];
+        for (ax, o) in out.iter_mut().enumerate() {
+            let fall = [-1.0, 1.0].map(|sgn| {
+                let mut x = Vector6::zeros();
+                x[ax] = sgn * deg.to_radians();
+                s0 - self.level_score(&perturb(t, &x), last)
+            });
+            *o = fall[0].min(fall[1]) / s0.abs().max(1e-9);
+        }
+        out
+    }
+
+    /// How much the score falls when the camera is shifted `delta_m` along each camera axis (both ways, the
+    /// smaller fall) with the rotation re-optimised on the two finest levels, as a share of the score at `t`: the
+    /// translation's observability (a shift along the optical axis barely rescales a street's far edges, and a
+    /// turn absorbs a shift across it for far points; what the turn cannot absorb is what the data says).
+    pub fn translation_sharpness(&self, t: &Isometry3<f64>, delta_m: f64) -> [f64; 3] {
+        let last = self.levels().saturating_sub(1);
+        let s0 = self.level_score(t, last);
+        let mut out = [0.0; 3];
+        for (ax, o) in out.iter_mut().enumerate() {
+            let fall = [-1.0, 1.0].map(|sgn| {
+                let mut x = Vector6::zeros();
+                x[3 + ax] = sgn * delta_m;
+                s0 - self.search_from(&perturb(t, &x), last.saturating_sub(1), true).score
+            });
+            *o = fall[0].min(fall[1]) / s0.abs().max(1e-9);
+        }
+        out
+    }
+
+    /// Points in reach of the images, over all frames.
+    pub fn points_len(&self) -> usize {
+        self.frames.iter().map(|f| f.points.len()).sum()
+    }
+
+    fn levels(&self) -> usize {
+        self.frames.first().map_or(0, |f| f.maps.len())
+    }
+
+    /// The summed score on map `level` (the finest past the last).
+    fn level_score(&self, t: &Isometry3<f64>, level: usize) -> f64 {
+        let level = level.min(self.levels().saturating_sub(1));
+        self.frames.iter().map(|f| score(&f.points, t, &self.proj, &f.maps[level], self.width)).sum()
+    }
+
+    /// One frame's score on map `level`.
+    pub fn frame_score(&self, frame: usize, t: &Isometry3<f64>, level: usize) -> f64 {
+        let level = level.min(self.levels().saturating_sub(1));
+        self.frames.get(frame).map_or(0.0, |f| score(&f.points, t, &self.proj, &f.maps[level], self.width))
     }
 
     /// The searched parameters: the rotation, and with `translation` the shift across the optical axis (camera
@@ -298,37 +402,56 @@ impl<'a> DenseProblem<'a> {
     }
 
     pub fn score_at(&self, t: &Isometry3<f64>, level: usize) -> f64 {
-        let level = level.min(self.maps.len().saturating_sub(1));
-        score(&self.points, t, &self.proj, &self.maps[level], self.width)
+        self.level_score(t, level)
     }
 
     /// Local grid search from `start` through the levels (each: hill-climb over all ±step combinations until the
     /// centre is best). With `cfg.translation = false` only the rotation moves.
     pub fn search(&self, start: &Isometry3<f64>) -> DenseOutcome {
+        self.search_from(start, 0, false)
+    }
+
+    /// [`DenseProblem::search`] from level `from_level` on; `rotation_only` keeps the translation.
+    pub fn search_from(&self, start: &Isometry3<f64>, from_level: usize, rotation_only: bool) -> DenseOutcome {
         let cfg = self.cfg;
         let mut t = *start;
         let mut moves = 0;
-        let last = self.maps.len().saturating_sub(1);
-        for (li, level) in cfg.levels.iter().enumerate() {
+        let last = self.levels().saturating_sub(1);
+        for (li, level) in cfg.levels.iter().enumerate().skip(from_level.min(last)) {
             let (rs, ts) = (level.rotation_step_deg.to_radians(), level.translation_step_m);
             // A level without a translation step moves the rotation only (the coarse levels: far points see a
             // shift of centimetres as a rotation, and a coarse shift step only trades against the rotation).
-            let dims = self.dims(ts > 0.0);
-            let combos = 3usize.pow(dims.len() as u32);
-            let map = &self.maps[li];
-            let mut best = score(&self.points, &t, &self.proj, map, self.width);
-            for _ in 0..cfg.max_moves {
-                let cand: Vec<(f64, Isometry3<f64>)> = (1..combos)
-                    .into_par_iter()
-                    .map(|mut c| {
+            // Rotation and translation move as two blocks (every ±step combination within a block, the best
+            // of both taken): 26 + 26 scores a move instead of the 728 of all six together, and the coupling
+            // (a turn traded for a shift) is followed over successive moves.
+            let dims = self.dims(ts > 0.0 && !rotation_only);
+            let blocks: Vec<Vec<usize>> =
+                [dims.iter().copied().filter(|&d| d < 3).collect(), dims.iter().copied().filter(|&d| d >= 3).collect()]
+                    .into_iter()
+                    .filter(|b: &Vec<usize>| !b.is_empty())
+                    .collect();
+            let moves_of: Vec<Vector6<f64>> = blocks
+                .iter()
+                .flat_map(|b| {
+                    (1..3usize.pow(b.len() as u32)).map(move |mut c| {
                         let mut x = Vector6::zeros();
-                        for &d in &dims {
+                        for &d in b {
                             let s = (c % 3) as f64 - 1.0;
                             c /= 3;
                             x[d] = s * if d < 3 { rs } else { ts };
                         }
-                        let tc = perturb(&t, &x);
-                        (score(&self.points, &tc, &self.proj, map, self.width), tc)
+                        x
+                    })
+                })
+                .filter(|x| x.iter().any(|v| *v != 0.0))
+                .collect();
+            let mut best = self.level_score(&t, li);
+            for _ in 0..cfg.max_moves {
+                let cand: Vec<(f64, Isometry3<f64>)> = moves_of
+                    .par_iter()
+                    .map(|x| {
+                        let tc = perturb(&t, x);
+                        (self.level_score(&tc, li), tc)
                     })
                     .collect();
                 let Some((s, tc)) = cand.into_iter().max_by(|a, b| a.0.total_cmp(&b.0)) else { break };
@@ -341,18 +464,17 @@ impl<'a> DenseProblem<'a> {
             }
         }
         // The peak test on the finest map and step.
-        let map = &self.maps[last];
-        let best = score(&self.points, &t, &self.proj, map, self.width);
+        let best = self.level_score(&t, last);
         let (rs, ts) =
             cfg.levels.last().map(|l| (l.rotation_step_deg.to_radians(), l.translation_step_m)).unwrap_or((0.0, 0.0));
         let mut below = 0usize;
         let mut total = 0usize;
-        for d in self.dims(ts > 0.0) {
+        for d in self.dims(ts > 0.0 && !rotation_only) {
             for s in [-1.0, 1.0] {
                 let mut x = Vector6::zeros();
                 x[d] = s * if d < 3 { rs } else { ts };
                 total += 1;
-                if score(&self.points, &perturb(&t, &x), &self.proj, map, self.width) < best {
+                if self.level_score(&perturb(&t, &x), last) < best {
                     below += 1;
                 }
             }
@@ -381,7 +503,7 @@ impl<'a> DenseProblem<'a> {
                 .par_iter()
                 .map(|c| {
                     let x = Vector6::new(c[0] as f64 * step, c[1] as f64 * step, c[2] as f64 * step, 0.0, 0.0, 0.0);
-                    (*c, score(&self.points, &perturb(init, &x), &self.proj, &self.maps[0], self.width))
+                    (*c, self.level_score(&perturb(init, &x), 0))
                 })
                 .collect();
             scored.sort_by(|a, b| b.1.total_cmp(&a.1));

@@ -59,6 +59,8 @@ pub struct LidarFeatures {
     /// Ring clouds with `dense.enabled`: the weighted depth and intensity steps the dense mode scores
     /// ([`crate::dense`]); empty otherwise (the point-to-line solver runs).
     pub dense: Vec<crate::dense::DensePoint>,
+    /// The unit the cloud's intensities came in; the thresholds apply after scaling them to 0–255.
+    pub intensity_unit: Option<crate::cloud::IntensityUnit>,
 }
 
 type Key = (i32, i32, i32);
@@ -78,13 +80,21 @@ pub fn extract_features(cloud: &Cloud, cfg: &CalibConfig, with_intensity: bool) 
     if cloud.len() < 100 {
         return Err(CalibError::NoLidarEdges { reason: format!("{} points: too few for any plane", cloud.len()) });
     }
+    let (cloud, unit) = cloud.normalised();
+    let mut f = extract_normalised(&cloud, cfg, with_intensity)?;
+    f.intensity_unit = Some(unit);
+    Ok(f)
+}
+
+fn extract_normalised(cloud: &Cloud, cfg: &CalibConfig, with_intensity: bool) -> Result<LidarFeatures, CalibError> {
     let pts: Vec<Point3<f64>> = cloud.points.iter().map(|p| p.p()).collect();
     if cfg.rings.mode != RingMode::Off {
         let rings = crate::rings::rings(cloud, &cfg.rings);
         if rings.is_empty() && cfg.rings.mode == RingMode::On {
             return Err(CalibError::NoLidarEdges {
                 reason: format!(
-                    "rings.mode = \"on\" but the {} points' elevations do not form ≥ {} rings (gaps of {}°)",
+                    "rings.mode = \"on\" but the {} points carry no laser index (`ring`/`line` field) and their \
+                     elevations do not form ≥ {} rings (gaps of {}°)",
                     pts.len(),
                     cfg.rings.min_rings,
                     cfg.rings.ring_gap_deg

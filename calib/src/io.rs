@@ -37,6 +37,17 @@ pub fn read_cloud(path: &Path) -> Result<Cloud, CalibError> {
 // ------------------------------------------------------------------------------------------------ PCD
 
 const INTENSITY_NAMES: [&str; 5] = ["intensity", "reflectivity", "reflectance", "scalar_intensity", "i"];
+/// The laser index: `ring` (velodyne_pointcloud, Ouster, Hesai), `line` (livox_ros_driver2), `laser_id`.
+const RING_NAMES: [&str; 3] = ["ring", "line", "laser_id"];
+
+/// A ring value as the cloud keeps it (out of range or non-integer: unknown).
+fn ring_of(v: f64) -> u16 {
+    if v.is_finite() && v >= 0.0 && v < f64::from(crate::NO_RING) && v.fract() == 0.0 {
+        v as u16
+    } else {
+        crate::NO_RING
+    }
+}
 
 /// The first element of a PCD field as f64 (any of its types).
 fn pcd_value(f: &pcd_rs::Field) -> f64 {
@@ -66,6 +77,7 @@ pub fn parse_pcd(bytes: &[u8], path: &Path) -> Result<Cloud, CalibError> {
         _ => return Err(fmt_err(path, format!("needs fields x, y, z; has {names:?}"))),
     };
     let ii = find(&INTENSITY_NAMES);
+    let ir = find(&RING_NAMES);
     let (expected, data_kind) = (reader.meta().num_points, reader.meta().data);
     let mut cloud = Cloud::default();
     let mut read = 0u64;
@@ -74,7 +86,8 @@ pub fn parse_pcd(bytes: &[u8], path: &Path) -> Result<Cloud, CalibError> {
             fmt_err(path, format!("{:?} data ends or is bad at point {read} of {expected}: {e}", data_kind))
         })?;
         let v = |k: usize| rec.0.get(k).map_or(f64::NAN, pcd_value);
-        cloud.push_checked(v(ix), v(iy), v(iz), ii.map(v).unwrap_or(0.0));
+        let ring = ir.map_or(crate::NO_RING, |k| ring_of(v(k)));
+        cloud.push_with_ring(v(ix), v(iy), v(iz), ii.map(v).unwrap_or(0.0), ring);
         read += 1;
     }
     if read < expected {
@@ -91,11 +104,12 @@ struct PlyVertex {
     xyz: [f64; 3],
     seen: u8,
     intensity: f64,
+    ring: u16,
 }
 
 impl ply_rs_bw::ply::PropertyAccess for PlyVertex {
     fn new() -> Self {
-        PlyVertex { xyz: [f64::NAN; 3], seen: 0, intensity: 0.0 }
+        PlyVertex { xyz: [f64::NAN; 3], seen: 0, intensity: 0.0, ring: crate::NO_RING }
     }
 
     fn set_property(&mut self, name: &str, p: ply_rs_bw::ply::Property) -> ply_rs_bw::ply::PropertyAccessResult {
@@ -118,6 +132,10 @@ impl ply_rs_bw::ply::PropertyAccess for PlyVertex {
                 self.intensity = v;
                 Set
             }
+            None if RING_NAMES.iter().any(|n| name.eq_ignore_ascii_case(n)) => {
+                self.ring = ring_of(v);
+                Set
+            }
             None => Ignored,
         }
     }
@@ -134,7 +152,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<Cloud, CalibError> {
     }
     let mut cloud = Cloud::default();
     for v in vertices {
-        cloud.push_checked(v.xyz[0], v.xyz[1], v.xyz[2], v.intensity);
+        cloud.push_with_ring(v.xyz[0], v.xyz[1], v.xyz[2], v.intensity, v.ring);
     }
     Ok(cloud)
 }
@@ -458,6 +476,7 @@ mod tests {
         assert_eq!(a.points.len(), 2, "the NaN point is dropped");
         assert_eq!(a.points, b.points);
         assert_eq!(b.points[1].intensity, 200.0);
+        assert!(b.has_rings() && b.points[1].ring == 7, "the `ring` field is kept");
         let e = parse_pcd(header("binary").as_bytes(), Path::new("c.pcd")).unwrap_err().to_string();
         assert!(e.contains("c.pcd") && e.contains("Binary data ends or is bad at point 0 of 3"), "{e}");
     }

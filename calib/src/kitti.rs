@@ -15,7 +15,12 @@ use crate::cloud::Cloud;
 use crate::io::{fmt_err, read_image};
 
 /// Reads a KITTI Velodyne scan: little-endian float32 `x y z reflectance` per point (reflectance 0–1 as KITTI
-/// gives it); points with a non-finite coordinate are left out.
+/// gives it); points with a non-finite coordinate are left out. The file has no ring field, but its points are in
+/// the order the lasers were read out: laser by laser, each one revolution from behind the car (azimuth −π) round
+/// to behind it again (+π). So the laser index is the count of azimuth wraps (+π → −π) before the point — the way
+/// KITTI's LOAM ports find their scan lines — and HDL-64E's lasers, whose elevations at a given range are spread by
+/// their offsets from the rotation axis (0.4–1.2° within one laser on the shared drive), still come apart. (A scan
+/// starts mid-revolution at the camera's cut, so the first and the last laser's pieces are separate rings.)
 pub fn read_velodyne_bin(path: &Path) -> Result<Cloud, CalibError> {
     let bytes = std::fs::read(path).map_err(|source| CalibError::Io { path: path.to_path_buf(), source })?;
     if bytes.is_empty() || !bytes.len().is_multiple_of(16) {
@@ -25,9 +30,19 @@ pub fn read_velodyne_bin(path: &Path) -> Result<Cloud, CalibError> {
         ));
     }
     let mut cloud = Cloud::default();
+    let mut ring = 0u16;
+    let mut last_azimuth: Option<f64> = None;
     for p in bytes.chunks_exact(16) {
         let f = |k: usize| f64::from(f32::from_le_bytes([p[4 * k], p[4 * k + 1], p[4 * k + 2], p[4 * k + 3]]));
-        cloud.push_checked(f(0), f(1), f(2), f(3));
+        let (x, y) = (f(0), f(1));
+        if x.is_finite() && y.is_finite() {
+            let az = y.atan2(x);
+            if last_azimuth.is_some_and(|a| a - az > std::f64::consts::PI) {
+                ring = ring.saturating_add(1).min(crate::NO_RING - 1);
+            }
+            last_azimuth = Some(az);
+        }
+        cloud.push_with_ring(x, y, f(2), f(3), ring);
     }
     Ok(cloud)
 }

@@ -19,13 +19,14 @@ pub mod edges2d;
 pub mod features;
 pub mod io;
 pub mod kitti;
+pub mod lidar_imu;
 pub mod online;
 pub mod overlay;
 pub mod plane;
 pub mod rings;
 pub mod solve;
 
-pub use cloud::{Cloud, CloudPoint};
+pub use cloud::{Cloud, CloudPoint, IntensityUnit, NO_RING};
 pub use config::CalibConfig;
 pub use edges2d::{ImageEdges, detect_image_edges};
 pub use features::{EdgeKind, EdgePoint, LidarFeatures, extract_features};

@@ -15,11 +15,29 @@ use crate::cloud::Cloud;
 use crate::config::RingConfig;
 use crate::features::{EdgeKind, EdgePoint};
 
-/// The points of each ring, sorted by azimuth (indices into the cloud); empty when the cloud has no rings.
+/// The points of each ring, sorted by azimuth (indices into the cloud); empty when the cloud has no rings. The
+/// laser index decides when every point has one ([`Cloud::has_rings`]: a `ring`/`line` field, KITTI's read-out
+/// order); otherwise the elevations must cluster.
 pub fn rings(cloud: &Cloud, cfg: &RingConfig) -> Vec<Vec<usize>> {
     let n = cloud.points.len();
     if n < 1000 {
         return Vec::new();
+    }
+    let az = |i: usize| f64::from(cloud.points[i].y).atan2(f64::from(cloud.points[i].x));
+    if cloud.has_rings() {
+        let mut by: std::collections::BTreeMap<u16, Vec<usize>> = std::collections::BTreeMap::new();
+        for (i, p) in cloud.points.iter().enumerate() {
+            by.entry(p.ring).or_default().push(i);
+        }
+        // A short piece (a laser cut at the scan's start) is still a ring; only a handful of returns is not.
+        return by
+            .into_values()
+            .filter(|g| g.len() >= cfg.min_ring_points.min(100))
+            .map(|mut g| {
+                g.sort_by(|&a, &b| az(a).total_cmp(&az(b)));
+                g
+            })
+            .collect();
     }
     let elev = |i: usize| {
         let p = &cloud.points[i];
@@ -42,7 +60,6 @@ pub fn rings(cloud: &Cloud, cfg: &RingConfig) -> Vec<Vec<usize>> {
     if count < cfg.min_rings || (in_rings as f64) < 0.9 * n as f64 {
         return Vec::new();
     }
-    let az = |i: usize| f64::from(cloud.points[i].y).atan2(f64::from(cloud.points[i].x));
     groups
         .into_iter()
         .filter(|g| g.len() >= min_pts)

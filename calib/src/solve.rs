@@ -68,6 +68,35 @@ pub struct CalibResult {
     pub method: &'static str,
     /// Whether the translation was estimated (false: kept from the initial guess, rotated with the camera).
     pub translation_estimated: bool,
+    /// Scan/image pairs the result is from.
+    pub frames: usize,
+    /// The dense mode with several frames: the translation's 1σ per camera axis (x right, y down, z forward),
+    /// metres, from the leave-one-frame-out spread (NaN with fewer than 3 frames), and which axes the data fixes
+    /// (an unobservable axis keeps the guess's value).
+    pub translation_sigma_m: [f64; 3],
+    pub translation_observable: [bool; 3],
+    /// The basin test's checks, each passed or not, with what it measured; `converged` is all of them.
+    pub checks: Vec<Check>,
+}
+
+/// One check of the basin test (see [`crate::config::DenseConfig`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Check {
+    pub name: &'static str,
+    pub passed: bool,
+    pub detail: String,
+}
+
+impl CalibResult {
+    /// The checks that failed, as one sentence (empty when all passed).
+    pub fn failed_checks(&self) -> String {
+        self.checks
+            .iter()
+            .filter(|c| !c.passed)
+            .map(|c| format!("{}: {}", c.name, c.detail))
+            .collect::<Vec<_>>()
+            .join("; ")
+    }
 }
 
 impl CalibResult {
@@ -86,7 +115,7 @@ impl CalibResult {
 /// polynomial is still monotonic (beyond it a far-off point could fold back into the image).
 pub struct Projector {
     pub c: CameraIntrinsics,
-    max_r2: f64,
+    pub(crate) max_r2: f64,
 }
 
 impl Projector {
@@ -614,34 +643,133 @@ pub fn calibrate_with_features(
         seconds: start.elapsed().as_secs_f64(),
         method: "edges",
         translation_estimated: true,
+        frames: 1,
+        translation_sigma_m: strans_of(&covariance),
+        translation_observable: [true; 3],
+        checks: vec![
+            Check {
+                name: "residual",
+                passed: rmse.is_finite() && rmse < 0.5 * gate,
+                detail: format!("RMSE {rmse:.3} px (< {:.2} px)", 0.5 * gate),
+            },
+            Check {
+                name: "starts agree",
+                passed: agreeing >= need,
+                detail: format!("{agreeing} of {} starts end at the result (need {need})", starts.len()),
+            },
+            Check { name: "solver", passed: best.converged, detail: "the last LM step was small".into() },
+        ],
     })
 }
 
-/// The dense mode for one spinning-LiDAR frame ([`crate::dense`]): the score's grid search from the guess and
-/// the best cells of a rotation grid; `converged` needs the winner at a strict local maximum of the finest map
-/// and ≥ `solver.min_agreeing` starts ending within `dense.agree_deg`/`dense.agree_m` of it.
+fn strans_of(c: &Matrix6<f64>) -> [f64; 3] {
+    [3, 4, 5].map(|i| if c[(i, i)].is_nan() { f64::NAN } else { c[(i, i)].max(0.0).sqrt() })
+}
+
+/// The dense mode for one spinning-LiDAR frame ([`crate::dense`]), through [`dense_frames`].
 // The arguments are the shared state of `calibrate_with_features`, passed on rather than rebuilt.
 #[allow(clippy::too_many_arguments)]
 fn calibrate_dense(
     features: &LidarFeatures,
     edges: &ImageEdges,
-    index: &EdgeIndex,
+    _index: &EdgeIndex,
     proj: &Projector,
     init: &Isometry3<f64>,
     cfg: &CalibConfig,
     progress: &(dyn Fn(&str, f64) + Sync),
     start: Instant,
 ) -> Result<CalibResult, CalibError> {
-    let (s, d) = (&cfg.solver, &cfg.dense);
-    progress("dense edge map", 0.2);
-    let image = crate::dense::DenseImage::new(&edges.gray, d);
-    let problem = crate::dense::DenseProblem::new(&features.dense, &image, &proj.c, init, d);
-    if problem.points.len() < s.min_matches {
+    dense_frames(&[features], &[edges], proj, init, cfg, progress, start)
+}
+
+/// Calibrates one extrinsic from several scans of a spinning LiDAR, each with the camera image taken with it (the
+/// rig moved between them: KITTI's frames, a walk's keyframes). The dense score is summed over the frames
+/// ([`crate::dense::DenseProblem::multi`]): structure that lines up in every frame outvotes what lines up in one
+/// by chance, and the frames together fix the translation one frame cannot. Returns the result with every
+/// frame's features and image edges (for the overlay).
+pub fn calibrate_frames(
+    frames: &[(Cloud, Gray)],
+    intrinsics: &CameraIntrinsics,
+    init: &Isometry3<f64>,
+    cfg: &CalibConfig,
+    with_intensity: bool,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<(CalibResult, Vec<LidarFeatures>, Vec<ImageEdges>), CalibError> {
+    let start = Instant::now();
+    if frames.is_empty() {
+        return Err(CalibError::Input { reason: "no frames".into() });
+    }
+    let mut features = Vec::with_capacity(frames.len());
+    let mut edges = Vec::with_capacity(frames.len());
+    for (k, (cloud, gray)) in frames.iter().enumerate() {
+        progress(&format!("features of frame {} of {}", k + 1, frames.len()), 0.3 * k as f64 / frames.len() as f64);
+        if gray.width != intrinsics.width as usize || gray.height != intrinsics.height as usize {
+            return Err(CalibError::Input {
+                reason: format!(
+                    "frame {k}: the image is {}×{} but the camera model says {}×{}",
+                    gray.width, gray.height, intrinsics.width, intrinsics.height
+                ),
+            });
+        }
+        let f = extract_features(cloud, cfg, with_intensity)?;
+        if f.dense.is_empty() && frames.len() > 1 {
+            return Err(CalibError::Input {
+                reason: format!(
+                    "frame {k}: several frames need ring clouds (a spinning LiDAR's scans; {} rings found here) — a \
+                     Livox's frames are accumulated into one dense cloud instead (--bag --frames N)",
+                    f.rings
+                ),
+            });
+        }
+        features.push(f);
+        edges.push(detect_image_edges(gray, &cfg.image)?);
+    }
+    let proj = Projector::new(intrinsics);
+    let mut r = if features[0].dense.is_empty() {
+        calibrate_with_features(&features[0], &edges[0], intrinsics, init, cfg, progress)?
+    } else {
+        let f: Vec<&LidarFeatures> = features.iter().collect();
+        let e: Vec<&ImageEdges> = edges.iter().collect();
+        dense_frames(&f, &e, &proj, init, cfg, progress, start)?
+    };
+    r.seconds = start.elapsed().as_secs_f64();
+    Ok((r, features, edges))
+}
+
+/// The dense search over one or more frames and its basin test (see [`crate::config::DenseConfig`]): the winner
+/// of the starts must be a strict local maximum that other starts reach, that each held-out half of the points
+/// reaches again, that stands out of its surroundings, and that lies within the guess's stated uncertainty.
+/// Several starts agreeing is not enough: a wrong optimum can attract several.
+// The arguments are the shared state of `calibrate_with_features`, passed on rather than rebuilt.
+#[allow(clippy::too_many_arguments)]
+fn dense_frames(
+    features: &[&LidarFeatures],
+    edges: &[&ImageEdges],
+    proj: &Projector,
+    init: &Isometry3<f64>,
+    cfg: &CalibConfig,
+    progress: &(dyn Fn(&str, f64) + Sync),
+    start: Instant,
+) -> Result<CalibResult, CalibError> {
+    let s = &cfg.solver;
+    let n = features.len();
+    let mut d = cfg.dense.clone();
+    if n > 1 && d.multi_frame_translation {
+        d.translation = true;
+        d.translation_along_axis = true;
+    }
+    progress("dense edge maps", 0.3);
+    let images: Vec<crate::dense::DenseImage> =
+        edges.iter().map(|e| crate::dense::DenseImage::new(&e.gray, &d)).collect();
+    let pairs: Vec<(&[crate::dense::DensePoint], &crate::dense::DenseImage)> =
+        features.iter().map(|f| f.dense.as_slice()).zip(images.iter()).collect();
+    let problem = crate::dense::DenseProblem::multi(&pairs, &proj.c, init, &d);
+    let total: usize = features.iter().map(|f| f.dense.len()).sum();
+    if problem.points_len() < s.min_matches {
         return Err(CalibError::NoOverlap {
             reason: format!(
-                "it puts {} of {} weighted ring steps near the {}×{} image (need ≥ {})",
-                problem.points.len(),
-                features.dense.len(),
+                "it puts {} of {total} weighted ring steps near the {}×{} image (need ≥ {})",
+                problem.points_len(),
                 proj.c.width,
                 proj.c.height,
                 s.min_matches
@@ -650,22 +778,159 @@ fn calibrate_dense(
     }
     progress("dense search", 0.4);
     let sol = problem.solve(init);
-    let best = &sol.outcomes[sol.best];
-    let t = best.t;
-    let gate = *s.thresholds_px.last().unwrap_or(&2.0);
-    let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
-    let m = find_matches(&features.edges, &t, proj, index, s, gate, occl);
-    // The point-to-line RMSE of the few ring edges that find a line at the last gate is reported for comparison;
-    // their covariance would claim a precision the score does not have, so there is none (NaN).
-    let rmse = statistics(&m, &t, proj, s).1;
-    let covariance = Matrix6::from_element(f64::NAN);
-    let in_view = features
-        .edges
-        .iter()
-        .filter(|e| proj.project(&(t * e.p).coords).is_some_and(|uv| proj.inside(&uv, 1.0)))
-        .count();
-    let mg = m.iter().filter(|x| x.kind == EdgeKind::Geometric).count();
+    let best = sol.outcomes[sol.best].clone();
+    let mut t = best.t;
+    let last = d.levels.len().saturating_sub(1);
+    // From the middle level on: the spread of a subset's optimum about the result, not a new global search.
+    let mid = d.levels.len() / 2;
+    let translation = d.translation;
+    let mut sigma = [f64::NAN; 3];
+    let mut observable = [translation; 3];
+    let mut translation_fall = None;
+    if translation && n >= 3 {
+        progress("leave-one-frame-out spread", 0.75);
+        let ends: Vec<Vector3<f64>> =
+            (0..n).map(|k| problem.subset(|f, _| f != k).search_from(&t, mid, false).t.translation.vector).collect();
+        let mean = ends.iter().sum::<Vector3<f64>>() / n as f64;
+        let fall = problem.translation_sharpness(&t, d.translation_probe_m);
+        for (ax, sg) in sigma.iter_mut().enumerate() {
+            let var = ends.iter().map(|e| (e[ax] - mean[ax]).powi(2)).sum::<f64>() * (n - 1) as f64 / n as f64;
+            *sg = var.sqrt();
+            observable[ax] = *sg <= d.max_translation_sigma_m && fall[ax] >= d.min_translation_sharpness;
+        }
+        translation_fall = Some(fall);
+        if observable.iter().any(|o| !o) {
+            // The unobservable axes keep the guess's value (turned with the camera), and the rotation settles.
+            let kept = t.rotation * init.rotation.inverse() * init.translation.vector;
+            let mut v = t.translation.vector;
+            for ax in 0..3 {
+                if !observable[ax] {
+                    v[ax] = kept[ax];
+                }
+            }
+            t = Isometry3::from_parts(v.into(), t.rotation);
+            t = problem.search_from(&t, last.saturating_sub(1), true).t;
+        }
+    }
+    progress("basin test", 0.85);
     let need = s.min_agreeing.min(sol.outcomes.len());
+    let mut checks = Vec::new();
+    if let Some(fall) = translation_fall {
+        let names = ["x (right)", "y (down)", "z (forward)"];
+        let weak: Vec<String> = (0..3)
+            .filter(|&ax| !observable[ax])
+            .map(|ax| {
+                format!(
+                    "{}: the score falls {:.2} % over ±{} m, 1σ {:.3} m",
+                    names[ax],
+                    100.0 * fall[ax],
+                    d.translation_probe_m,
+                    sigma[ax]
+                )
+            })
+            .collect();
+        checks.push(Check {
+            name: "translation observable",
+            passed: weak.is_empty(),
+            detail: if weak.is_empty() {
+                format!(
+                    "every camera axis: the score falls ≥ {:.1} % over ±{} m and the leave-one-frame-out 1σ ≤ {} m",
+                    100.0 * d.min_translation_sharpness,
+                    d.translation_probe_m,
+                    d.max_translation_sigma_m
+                )
+            } else {
+                format!(
+                    "these frames do not fix the translation along camera {} (need a fall ≥ {:.1} % and 1σ ≤ {} m): \
+                     move the rig so the scene's depth and direction vary, or give more frames",
+                    weak.join("; "),
+                    100.0 * d.min_translation_sharpness,
+                    d.max_translation_sigma_m
+                )
+            },
+        });
+    }
+    let peak = problem.search_from(&t, last, !observable.iter().all(|o| *o)).peak_share;
+    checks.push(Check {
+        name: "strict peak",
+        passed: best.peak_share >= 1.0 && peak >= 1.0,
+        detail: format!("{:.0} % of the finest neighbours score lower", 100.0 * peak.min(best.peak_share)),
+    });
+    checks.push(Check {
+        name: "starts agree",
+        passed: sol.agreeing >= need,
+        detail: format!(
+            "{} of {} starts end within {}°/{} m (need {need})",
+            sol.agreeing,
+            sol.outcomes.len(),
+            d.agree_deg,
+            d.agree_m
+        ),
+    });
+    let mut worst = (0f64, 0f64);
+    for parity in 0..2 {
+        let o = problem.subset(|_, i| i % 2 == parity).search_from(&t, mid, !translation);
+        worst.0 = worst.0.max(o.t.rotation.angle_to(&t.rotation).to_degrees());
+        let mut dt = o.t.translation.vector - t.translation.vector;
+        for ax in 0..3 {
+            if !observable[ax] {
+                dt[ax] = 0.0;
+            }
+        }
+        worst.1 = worst.1.max(dt.norm());
+    }
+    checks.push(Check {
+        name: "held-out halves",
+        passed: worst.0 <= d.holdout_agree_deg && worst.1 <= d.holdout_agree_m,
+        detail: format!(
+            "each half of the points, searched from the result, ends within {:.3}° / {:.3} m (≤ {}° / {} m)",
+            worst.0, worst.1, d.holdout_agree_deg, d.holdout_agree_m
+        ),
+    });
+    let sharp = problem.sharpness(&t, d.sharpness_probe_deg);
+    let least = sharp.iter().copied().fold(f64::INFINITY, f64::min);
+    checks.push(Check {
+        name: "sharp peak",
+        passed: least >= d.min_sharpness,
+        detail: format!(
+            "the score falls by ≥ {:.1} % {}° away about every axis (x {:.1} %, y {:.1} %, z {:.1} %; need {:.1} %)",
+            100.0 * least,
+            d.sharpness_probe_deg,
+            100.0 * sharp[0],
+            100.0 * sharp[1],
+            100.0 * sharp[2],
+            100.0 * d.min_sharpness
+        ),
+    });
+    let from_init = (
+        t.rotation.angle_to(&init.rotation).to_degrees(),
+        (t.translation.vector - t.rotation * init.rotation.inverse() * init.translation.vector).norm(),
+    );
+    checks.push(Check {
+        name: "within the guess's uncertainty",
+        passed: from_init.0 <= 3.0 * d.init_sigma_deg && from_init.1 <= 3.0 * d.init_sigma_m,
+        detail: format!(
+            "{:.2}° / {:.3} m from --init (3σ: {:.1}° / {:.2} m)",
+            from_init.0,
+            from_init.1,
+            3.0 * d.init_sigma_deg,
+            3.0 * d.init_sigma_m
+        ),
+    });
+    // The point-to-line RMSE of the ring edges that find a line at the last gate, over all frames, is reported
+    // for comparison; their covariance would claim a precision the score does not have, so there is none (NaN).
+    let gate = *s.thresholds_px.last().unwrap_or(&2.0);
+    let mut m = Vec::new();
+    let mut in_view = 0;
+    for (f, e) in features.iter().zip(edges) {
+        let index = EdgeIndex::new(e);
+        let occl = (!f.occluders.is_empty()).then_some(f.occluders.as_slice());
+        m.extend(find_matches(&f.edges, &t, proj, &index, s, gate, occl));
+        in_view +=
+            f.edges.iter().filter(|e| proj.project(&(t * e.p).coords).is_some_and(|uv| proj.inside(&uv, 1.0))).count();
+    }
+    let rmse = statistics(&m, &t, proj, s).1;
+    let mg = m.iter().filter(|x| x.kind == EdgeKind::Geometric).count();
     let agree0 = {
         let o = &sol.outcomes[0].t;
         o.rotation.angle_to(&t.rotation).to_degrees() <= d.agree_deg
@@ -674,17 +939,17 @@ fn calibrate_dense(
     progress("done", 1.0);
     Ok(CalibResult {
         t_camera_lidar: t,
-        converged: best.peak_share >= 1.0 && sol.agreeing >= need,
+        converged: checks.iter().all(|c| c.passed),
         rmse_px: rmse,
         matched_points: m.len(),
         matched_geometric: mg,
         matched_intensity: m.len() - mg,
         inlier_share: m.len() as f64 / in_view.max(1) as f64,
-        lidar_edges: features.edges.len(),
-        geometric_edges: features.geometric,
-        intensity_edges: features.intensity,
-        image_edges: edges.map.points.len(),
-        covariance,
+        lidar_edges: features.iter().map(|f| f.edges.len()).sum(),
+        geometric_edges: features.iter().map(|f| f.geometric).sum(),
+        intensity_edges: features.iter().map(|f| f.intensity).sum(),
+        image_edges: edges.iter().map(|e| e.map.points.len()).sum(),
+        covariance: Matrix6::from_element(f64::NAN),
         rotation_searched: sol.outcomes.len() > 1,
         starts: sol.outcomes.len(),
         starts_agreeing: sol.agreeing,
@@ -693,7 +958,11 @@ fn calibrate_dense(
         iterations: best.moves,
         seconds: start.elapsed().as_secs_f64(),
         method: "dense",
-        translation_estimated: d.translation,
+        translation_estimated: translation && observable.iter().any(|o| *o),
+        frames: n,
+        translation_sigma_m: sigma,
+        translation_observable: observable,
+        checks,
     })
 }
 

@@ -326,3 +326,73 @@ fn a_real_spinning_lidar_frame_calibrates_its_rotation_from_the_cli() {
     eprintln!("rotation {er:.3}° from the reference");
     assert!(er <= 0.3, "{er}° from the reference");
 }
+
+/// KITTI raw (the shared drive): several frames through the CLI. Whether or not the basin test passes, the JSON
+/// carries its evidence, and a refusal keeps the old file; the stereo pair cross-validates against the rig.
+#[test]
+fn the_cli_keeps_the_old_calibration_when_it_cannot_decide_and_cross_validates_the_stereo_pair() {
+    let d = calib::kitti::KittiDrive::open(
+        &humanoid_tests::shared_dir().join("data/kitti_raw_2011_09_26_drive_0009/2011_09_26"),
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, t: &Isometry3<f64>| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, calib::io::extrinsic_yaml(t, "test")).unwrap();
+        p
+    };
+    let init2 = write("init2.yaml", &d.camera(2).unwrap().reference_t_camera_lidar);
+    let init3 = write("init3.yaml", &d.camera(3).unwrap().reference_t_camera_lidar);
+    let out = dir.path().join("out.yaml");
+    std::fs::write(&out, "old calibration").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .args(["calib", "lidar-camera", "--kitti"])
+        .arg(&d.dir)
+        .args(["--frames", "0..2", "--camera", "2", "--json", "--init"])
+        .arg(&init2)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    let j: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout} {stderr}"));
+    assert_eq!(j["frames"], 3);
+    assert_eq!(j["rings"], 65);
+    assert_eq!(j["intensity_unit"], "0-1");
+    assert!(j["checks"].as_array().is_some_and(|c| c.len() >= 5), "{j}");
+    if j["converged"] == false {
+        assert!(!o.status.success() && stderr.contains("cannot decide") && stderr.contains("old calibration stays"));
+        assert_eq!(std::fs::read_to_string(&out).unwrap(), "old calibration", "the old file is untouched");
+        assert_eq!(j["written"], false);
+    } else {
+        assert!(o.status.success() && j["written"] == true);
+    }
+    let bad = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .args(["calib", "lidar-camera", "--kitti"])
+        .arg(&d.dir)
+        .args(["--frames", "4..2", "--init"])
+        .arg(&init2)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--frames \"4..2\": want `a..b`"));
+
+    let o = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .args(["calib", "cross-validate", "--json", "--frames", "0..2", "--kitti"])
+        .arg(&d.dir)
+        .arg("--init-left")
+        .arg(&init2)
+        .arg("--init-right")
+        .arg(&init3)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    eprintln!("cross-validate: {j}");
+    assert!((j["rig_baseline_m"].as_f64().unwrap() - 0.5327).abs() < 1e-3);
+    assert_eq!(j["cameras"].as_array().map(Vec::len), Some(2));
+    assert!(j["against_rig"]["rotation_deg"].as_f64().is_some_and(f64::is_finite));
+    assert!(j["both_converged"].is_boolean());
+}

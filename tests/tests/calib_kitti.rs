@@ -50,3 +50,85 @@ fn the_drive_reads_and_its_calibration_projects_as_the_dataset_says() {
     assert!(e.contains("frame 13") && e.contains("0..=12"), "{e}");
     assert!(d.camera(1).unwrap_err().to_string().contains("2 (left) and 3 (right)"));
 }
+
+#[test]
+fn the_velodyne_rings_come_from_the_read_out_order_and_the_reflectance_is_scaled() {
+    // The .bin has no ring field; the lasers are read out one by one, each a revolution from −π to +π, so the
+    // ring is the count of azimuth wraps. Elevation clustering finds nothing on an HDL-64E (its lasers' elevations
+    // spread with range), the read-out order finds all 64 (65 pieces: the first laser is cut at the scan's start).
+    let d = drive();
+    let (cloud, _) = d.frame(0, 2).unwrap();
+    assert!(cloud.has_rings());
+    let cfg = calib::CalibConfig::default();
+    let rings = calib::rings::rings(&cloud, &cfg.rings);
+    assert_eq!(rings.len(), 65, "rings from the read-out order");
+    let mut no_index = cloud.clone();
+    no_index.points.iter_mut().for_each(|p| p.ring = calib::NO_RING);
+    assert!(calib::rings::rings(&no_index, &cfg.rings).is_empty(), "the elevations alone do not cluster");
+    // Each ring's points lie at one elevation within ~1.2° (the laser's range-dependent spread), and neighbouring
+    // rings step down.
+    let elev = |i: usize| {
+        let p = &cloud.points[i];
+        f64::from(p.z).atan2(f64::from(p.x).hypot(f64::from(p.y))).to_degrees()
+    };
+    let medians: Vec<f64> = rings
+        .iter()
+        .map(|r| {
+            let mut e: Vec<f64> = r.iter().map(|&i| elev(i)).collect();
+            e.sort_by(f64::total_cmp);
+            e[e.len() / 2]
+        })
+        .collect();
+    assert!(medians[1] > 1.5 && medians[64] < -22.0, "top {} bottom {}", medians[1], medians[64]);
+    // Reflectance 0–1 is found as such and brought to the thresholds' 0–255.
+    let (n, unit) = cloud.normalised();
+    assert_eq!(unit, calib::IntensityUnit::Unit);
+    assert!(n.points.iter().any(|p| p.intensity > 200.0));
+    let f = calib::extract_features(&cloud, &cfg, true).unwrap();
+    assert_eq!((f.rings, f.intensity_unit), (65, Some(calib::IntensityUnit::Unit)));
+    assert!(
+        f.dense.len() > 5000 && f.intensity > 500,
+        "{} dense steps, {} intensity edges",
+        f.dense.len(),
+        f.intensity
+    );
+}
+
+fn frames(d: &KittiDrive, range: std::ops::RangeInclusive<usize>, camera: u8) -> Vec<(calib::Cloud, calib::io::Gray)> {
+    range
+        .map(|i| {
+            let (cloud, image) = d.frame(i, camera).unwrap();
+            (cloud, calib::io::Gray::from_image(&image).unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn five_frames_hold_the_rotation_and_refuse_a_translation_they_do_not_fix() {
+    // Five scan/image pairs (frames 0–4, camera 2) from the dataset's calibration: the joint dense search keeps the
+    // rotation within 0.2° of it. The translation is searched too, but along camera x the score has no peak once
+    // the rotation is re-optimised (a shift across the view of far edges is a turn), so the result is not
+    // `converged` and says which axis: what the CLI turns into "cannot decide … the old calibration stays".
+    let d = drive();
+    let cam = d.camera(2).unwrap();
+    let cfg = calib::CalibConfig::default();
+    let f = frames(&d, 0..=4, 2);
+    let reference = cam.reference_t_camera_lidar;
+    let (r, feats, _) =
+        calib::solve::calibrate_frames(&f, &cam.intrinsics, &reference, &cfg, true, &|_, _| {}).unwrap();
+    let deg = r.t_camera_lidar.rotation.angle_to(&reference.rotation).to_degrees();
+    let cm = 100.0 * (r.t_camera_lidar.translation.vector - reference.translation.vector).norm();
+    eprintln!(
+        "5 frames from the reference: {deg:.3}° {cm:.1} cm, σ {:?}, checks: {}",
+        r.translation_sigma_m,
+        r.failed_checks()
+    );
+    assert_eq!((r.frames, feats.len()), (5, 5));
+    assert!(deg < 0.2, "{deg}°");
+    assert!(r.translation_sigma_m.iter().all(|s| s.is_finite() && *s < 0.05), "{:?}", r.translation_sigma_m);
+    assert!(!r.converged && r.failed_checks().contains("camera x"), "{}", r.failed_checks());
+    // The checks that passed are the basin's: a strict, sharp peak the halves come back to.
+    for name in ["strict peak", "held-out halves", "sharp peak", "within the guess's uncertainty"] {
+        assert!(r.checks.iter().any(|c| c.name == name && c.passed), "{name}: {:?}", r.checks);
+    }
+}

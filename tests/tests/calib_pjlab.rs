@@ -319,7 +319,7 @@ fn one_frame_does_not_peak_the_translation_at_the_reference() {
         "{} weighted steps in reach; score {s0:.0} at the reference, restart noise sd {noise:.1}; a 0.3° turn costs \
          {turn_drop:.0}, a 2 cm shift changes it by ≤ {shift_change:.0}; profiles at −4, −2, 0, +2, +4 cm along \
          camera x {:.0?}, y {:.0?}, z {:.0?}; the x–z peak at ({:+.0}, {:+.0}) cm, +{:.0} over the reference",
-        prob.points.len(),
+        prob.points_len(),
         profiles[0],
         profiles[1],
         profiles[2],

@@ -1,5 +1,8 @@
 //! `humanoid calib lidar-camera`: targetless LiDAR–camera extrinsic calibration from one dense cloud and one image
-//! (or the first seconds of a recording). The output file is written only on success, atomically.
+//! (or the first seconds of a recording, or several scan/image pairs of a KITTI drive). The output file is written
+//! only when the basin test passes, atomically; otherwise the old calibration stays and the failed checks are said.
+//! `humanoid calib cross-validate`: both cameras of a stereo rig calibrated to the LiDAR independently, their
+//! relative pose against the rig's (the humanoid paper §2).
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
@@ -18,6 +21,30 @@ pub struct CalibArgs {
 enum CalibCommand {
     /// T_camera_lidar from natural geometric and intensity edges (no target).
     LidarCamera(LidarCameraArgs),
+    /// Both cameras of a KITTI drive's stereo pair calibrated to the LiDAR independently; their relative pose
+    /// against the rig's known one.
+    CrossValidate(CrossValidateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CrossValidateArgs {
+    /// A KITTI raw drive (as `lidar-camera --kitti`).
+    #[arg(long)]
+    kitti: PathBuf,
+    /// Frames, `a..b` (inclusive) or one index.
+    #[arg(long, default_value = "0..4")]
+    frames: String,
+    /// Initial guesses of camera 2 (left) and camera 3 (right), as `--init`.
+    #[arg(long)]
+    init_left: PathBuf,
+    #[arg(long)]
+    init_right: PathBuf,
+    /// Calibration settings (default: the shipped calib.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// One JSON object on stdout instead of text.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -35,15 +62,17 @@ pub struct LidarCameraArgs {
     /// how far the result is from the dataset's own calibration (a per-day reference, not a survey).
     #[arg(long, conflicts_with_all = ["intrinsics", "image"])]
     kitti: Option<PathBuf>,
-    /// With --kitti: which frame (its position in the drive, from 0).
-    #[arg(long, default_value_t = 0, requires = "kitti")]
+    /// With --kitti: which frame (its position in the drive, from 0); --frames a..b takes several.
+    #[arg(long, default_value_t = 0, requires = "kitti", conflicts_with = "frames")]
     frame: usize,
     /// With --kitti: the colour camera, 2 (left) or 3 (right).
     #[arg(long, default_value_t = 2, requires = "kitti")]
     camera: u8,
-    /// LiDAR frames to accumulate from --bag (a Mid-70 needs seconds: 20 frames = 2 s).
-    #[arg(long, default_value_t = 20)]
-    frames: usize,
+    /// With --bag: LiDAR frames to accumulate (a Mid-70 needs seconds: 20 frames = 2 s; default 20). With
+    /// --kitti: the scan/image pairs, `a..b` (inclusive), calibrated jointly (one extrinsic, the score summed; the
+    /// translation too, with its 1σ per camera axis and the axes the frames leave unobservable).
+    #[arg(long)]
+    frames: Option<String>,
     /// Camera image (PNG or JPEG); with --bag, defaults to the frame nearest the end of the accumulated LiDAR frames.
     #[arg(long)]
     image: Option<PathBuf>,
@@ -83,7 +112,115 @@ pub struct LidarCameraArgs {
 pub fn run(args: &CalibArgs) -> Result<()> {
     match &args.command {
         CalibCommand::LidarCamera(a) => lidar_camera(a),
+        CalibCommand::CrossValidate(a) => cross_validate(a),
     }
+}
+
+/// `a..b` (inclusive) or `n` as frame indices.
+fn parse_range(s: &str) -> Result<std::ops::RangeInclusive<usize>> {
+    let bad = || format!("--frames {s:?}: want `a..b` (inclusive, a ≤ b) or one index");
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (a.trim().parse::<usize>().with_context(bad)?, b.trim().parse::<usize>().with_context(bad)?),
+        None => {
+            let n = s.trim().parse::<usize>().with_context(bad)?;
+            (n, n)
+        }
+    };
+    if a > b {
+        bail!(bad());
+    }
+    Ok(a..=b)
+}
+
+/// A KITTI drive's scan/image pairs for camera `camera`, with its model and the dataset's extrinsic.
+type KittiFrames = (Vec<(Cloud, Gray)>, Vec<msgs::Image>, msgs::CameraIntrinsics, nalgebra::Isometry3<f64>);
+
+fn kitti_frames(dir: &std::path::Path, frames: std::ops::RangeInclusive<usize>, camera: u8) -> Result<KittiFrames> {
+    let drive = calib::kitti::KittiDrive::open(dir).context("--kitti")?;
+    let cam = drive.camera(camera).context("--camera")?;
+    let mut pairs = Vec::new();
+    let mut images = Vec::new();
+    for i in frames {
+        let (cloud, image) = drive.frame(i, camera).context("--frames")?;
+        pairs.push((cloud, Gray::from_image(&image)?));
+        images.push(image);
+    }
+    Ok((pairs, images, cam.intrinsics, cam.reference_t_camera_lidar))
+}
+
+fn checks_json(r: &calib::CalibResult) -> serde_json::Value {
+    r.checks
+        .iter()
+        .map(|c| serde_json::json!({"name": c.name, "passed": c.passed, "detail": c.detail}))
+        .collect::<Vec<_>>()
+        .into()
+}
+
+/// Rotation [deg] and translation [m] between two extrinsics.
+fn distance(a: &nalgebra::Isometry3<f64>, b: &nalgebra::Isometry3<f64>) -> (f64, f64) {
+    (a.rotation.angle_to(&b.rotation).to_degrees(), (a.translation.vector - b.translation.vector).norm())
+}
+
+fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
+    let (cfg, source) = crate::configs::calib(a.config.as_deref())?;
+    cfg.validate(&source)?;
+    let range = parse_range(&a.frames)?;
+    let mut out = Vec::new();
+    for (camera, init) in [(2u8, &a.init_left), (3, &a.init_right)] {
+        let init_t = io::read_extrinsic(init)
+            .with_context(|| format!("--init-{}", if camera == 2 { "left" } else { "right" }))?;
+        let (pairs, _, intrinsics, reference) = kitti_frames(&a.kitti, range.clone(), camera)?;
+        let (r, _, _) = calib::solve::calibrate_frames(&pairs, &intrinsics, &init_t, &cfg, true, &|_, _| {})
+            .with_context(|| format!("camera {camera}"))?;
+        out.push((camera, r, reference));
+    }
+    let (l, r) = (&out[0], &out[1]);
+    // The right camera in the left camera's frame, from the two calibrations and from the rig.
+    let rel = l.1.t_camera_lidar * r.1.t_camera_lidar.inverse();
+    let rig = l.2 * r.2.inverse();
+    let (deg, m) = distance(&rel, &rig);
+    let both = l.1.converged && r.1.converged;
+    let cam = |(camera, res, reference): &(u8, calib::CalibResult, nalgebra::Isometry3<f64>)| {
+        let (d, t) = distance(&res.t_camera_lidar, reference);
+        serde_json::json!({
+            "camera": camera, "converged": res.converged, "checks": checks_json(res),
+            "translation_sigma_m": res.translation_sigma_m, "translation_observable": res.translation_observable,
+            "reference": {"rotation_error_deg": d, "translation_error_m": t}, "seconds": res.seconds,
+        })
+    };
+    let v = rel.translation.vector;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "frames": range.clone().count(),
+                "both_converged": both,
+                "relative_pose": {"translation": [v.x, v.y, v.z], "baseline_m": v.norm()},
+                "rig_baseline_m": rig.translation.vector.norm(),
+                "against_rig": {"rotation_deg": deg, "translation_m": m},
+                "cameras": [cam(l), cam(r)],
+            })
+        );
+    } else {
+        for (camera, res, reference) in &out {
+            let (d, t) = distance(&res.t_camera_lidar, reference);
+            println!(
+                "camera {camera}: converged {}, {d:.3}° / {:.1} cm from the dataset's calibration{}",
+                res.converged,
+                100.0 * t,
+                if res.converged { String::new() } else { format!(" ({})", res.failed_checks()) }
+            );
+        }
+        println!(
+            "right camera in the left's frame: baseline {:.4} m (the rig's {:.4} m); against the rig {deg:.3}° and {:.1} cm \
+             (the humanoid paper: 0.12–0.18° / 1.7–2.1 cm){}",
+            v.norm(),
+            rig.translation.vector.norm(),
+            100.0 * m,
+            if both { "" } else { "; not both converged: the figure is not a validation" }
+        );
+    }
+    Ok(())
 }
 
 fn load_config(a: &LidarCameraArgs) -> Result<CalibConfig> {
@@ -112,15 +249,23 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     bar.set_message("reading inputs");
     let init = io::read_extrinsic(&a.init).context("--init")?;
     let mut reference = None;
+    let mut extra: Vec<(Cloud, Gray)> = Vec::new();
     let (cloud, image, intrinsics) = if let Some(dir) = &a.kitti {
-        let drive = calib::kitti::KittiDrive::open(dir).context("--kitti")?;
-        let cam = drive.camera(a.camera).context("--camera")?;
-        let (cloud, image) = drive.frame(a.frame, a.camera).context("--frame")?;
-        reference = Some(cam.reference_t_camera_lidar);
-        (cloud, image, cam.intrinsics)
+        let range = match &a.frames {
+            Some(f) => parse_range(f)?,
+            None => a.frame..=a.frame,
+        };
+        let (mut pairs, images, intrinsics, r) = kitti_frames(dir, range, a.camera)?;
+        reference = Some(r);
+        let (cloud, _) = pairs.remove(0);
+        extra = pairs;
+        (cloud, images.into_iter().next().context("--frames: no frame")?, intrinsics)
     } else if let Some(bag) = &a.bag {
-        let data =
-            io::read_bag(bag, a.frames.max(1), usize::MAX).with_context(|| format!("--bag {}", bag.display()))?;
+        let n = match &a.frames {
+            Some(f) => f.parse::<usize>().with_context(|| format!("--frames {f:?}: with --bag, a count of frames"))?,
+            None => 20,
+        };
+        let data = io::read_bag(bag, n.max(1), usize::MAX).with_context(|| format!("--bag {}", bag.display()))?;
         if data.lidar.is_empty() {
             let names: Vec<&str> = msgs::topics::LIDAR_FULL_FRAMES.iter().map(|t| t.name).collect();
             bail!("--bag {}: no LiDAR frames on {}", bag.display(), names.join(" or "));
@@ -169,6 +314,13 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
                 intrinsics.height
             );
         }
+        if !extra.is_empty() {
+            let mut frames = vec![(cloud.clone(), gray.clone())];
+            frames.append(&mut extra);
+            let (r, mut f, mut e) =
+                calib::solve::calibrate_frames(&frames, &intrinsics, &init, &cfg, with_intensity, &progress)?;
+            return Ok((r, f.swap_remove(0), e.swap_remove(0)));
+        }
         progress("image edges", 0.0);
         let edges = calib::detect_image_edges(&gray, &cfg.image)?;
         progress("LiDAR edges", 0.1);
@@ -182,21 +334,23 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     let rot_change = r.t_camera_lidar.rotation.angle_to(&init.rotation).to_degrees();
     let trans_change = (r.t_camera_lidar.translation.vector - init.translation.vector).norm();
     let (srot, strans) = r.sigmas();
-    if !r.converged && !a.force {
+    let refused = !r.converged && !a.force;
+    if let Some(ov) = &a.overlay {
+        let proj = calib::solve::Projector::new(&intrinsics);
+        let o = calib::overlay::before_after(&image, &edges, &features.edges, &proj, &init, &r.t_camera_lidar);
+        crate::plot::calib_overlay(ov, &o).context("--overlay")?;
+    }
+    if refused && !a.json {
         bail!(
-            "the solver did not converge (RMSE {:.3} px, {} matches, {} of {} starts agree on the result); {} not \
-             written (--force writes it anyway)",
+            "cannot decide: {} (RMSE {:.3} px, {} matches, {} of {} starts agree); {} not written, the old \
+             calibration stays (--force writes it anyway)",
+            r.failed_checks(),
             r.rmse_px,
             r.matched_points,
             r.starts_agreeing,
             r.starts,
             a.out.display()
         );
-    }
-    if let Some(ov) = &a.overlay {
-        let proj = calib::solve::Projector::new(&intrinsics);
-        let o = calib::overlay::before_after(&image, &edges, &features.edges, &proj, &init, &r.t_camera_lidar);
-        crate::plot::calib_overlay(ov, &o).context("--overlay")?;
     }
     let comment = format!(
         "humanoid calib lidar-camera: RMSE {:.3} px over {} matched edge points ({} geometric, {} intensity)\n\
@@ -212,7 +366,9 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
         strans[1],
         strans[2]
     );
-    io::write_atomic(&a.out, io::extrinsic_yaml(&r.t_camera_lidar, &comment).as_bytes()).context("--out")?;
+    if !refused {
+        io::write_atomic(&a.out, io::extrinsic_yaml(&r.t_camera_lidar, &comment).as_bytes()).context("--out")?;
+    }
     // Against the dataset's calibration, where the input has one (--kitti).
     let off_reference = reference.map(|t: nalgebra::Isometry3<f64>| {
         let d = t.inverse() * r.t_camera_lidar;
@@ -245,9 +401,19 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
             "intensity": with_intensity,
             "t_camera_lidar": {"translation": [v.x, v.y, v.z], "rotation": [q.i, q.j, q.k, q.w]},
             "out": a.out,
+            "written": !refused,
+            "frames": r.frames,
+            "checks": checks_json(&r),
+            "translation_sigma_m": r.translation_sigma_m,
+            "translation_observable": r.translation_observable,
+            "intensity_unit": features.intensity_unit.map(|u| u.name()),
+            "rings": features.rings,
             "reference": off_reference.map(|(deg, m)| serde_json::json!({"rotation_error_deg": deg, "translation_error_m": m})),
         });
         println!("{j}");
+        if refused {
+            bail!("cannot decide: {}; {} not written, the old calibration stays", r.failed_checks(), a.out.display());
+        }
     } else {
         if r.method == "dense" {
             println!(
