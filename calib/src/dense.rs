@@ -322,29 +322,14 @@ impl<'a> DenseProblem<'a> {
                 maps: fr.maps.clone(),
             })
             .collect();
-        DenseProblem {
-            frames,
-            proj: Projector { c: self.proj.c, max_r2: self.proj.max_r2 },
-            width: self.width,
-            cfg: self.cfg,
-        }
+        DenseProblem { frames, proj: self.proj.clone(), width: self.width, cfg: self.cfg }
     }
 
     /// How much the score falls `deg` away about each camera axis (both ways, the smaller fall), as a share of
     /// the score at `t`, on the finest map: a peak that stands out, not a plateau.
     pub fn sharpness(&self, t: &Isometry3<f64>, deg: f64) -> [f64; 3] {
         let last = self.levels().saturating_sub(1);
-        let s0 = self.level_score(t, last);
-        let mut out = [0.0; 3];
-        for (ax, o) in out.iter_mut().enumerate() {
-            let fall = [-1.0, 1.0].map(|sgn| {
-                let mut x = Vector6::zeros();
-                x[ax] = sgn * deg.to_radians();
-                s0 - self.level_score(&perturb(t, &x), last)
-            });
-            *o = fall[0].min(fall[1]) / s0.abs().max(1e-9);
-        }
-        out
+        self.falls(t, |ax| Vector6::ith(ax, deg.to_radians()), |p| self.level_score(p, last))
     }
 
     /// How much the score falls when the camera is shifted `delta_m` along each camera axis (both ways, the
@@ -353,17 +338,22 @@ impl<'a> DenseProblem<'a> {
     /// turn absorbs a shift across it for far points; what the turn cannot absorb is what the data says).
     pub fn translation_sharpness(&self, t: &Isometry3<f64>, delta_m: f64) -> [f64; 3] {
         let last = self.levels().saturating_sub(1);
-        let s0 = self.level_score(t, last);
-        let mut out = [0.0; 3];
-        for (ax, o) in out.iter_mut().enumerate() {
-            let fall = [-1.0, 1.0].map(|sgn| {
-                let mut x = Vector6::zeros();
-                x[3 + ax] = sgn * delta_m;
-                s0 - self.search_from(&perturb(t, &x), last.saturating_sub(1), true).score
-            });
-            *o = fall[0].min(fall[1]) / s0.abs().max(1e-9);
-        }
-        out
+        self.falls(t, |ax| Vector6::ith(3 + ax, delta_m), |p| self.search_from(p, last.saturating_sub(1), true).score)
+    }
+
+    /// The smaller fall of `probe` from the finest score at `t`, moving by ±`step(axis)`, for the three axes, as
+    /// a share of that score.
+    fn falls(
+        &self,
+        t: &Isometry3<f64>,
+        step: impl Fn(usize) -> Vector6<f64>,
+        probe: impl Fn(&Isometry3<f64>) -> f64,
+    ) -> [f64; 3] {
+        let s0 = self.level_score(t, self.levels().saturating_sub(1));
+        std::array::from_fn(|ax| {
+            let fall = [-1.0, 1.0].map(|sgn| s0 - probe(&perturb(t, &(step(ax) * sgn))));
+            fall[0].min(fall[1]) / s0.abs().max(1e-9)
+        })
     }
 
     /// Points in reach of the images, over all frames.

@@ -170,18 +170,30 @@ impl KittiDrive {
 
     /// Frame `n` (its position in [`KittiDrive::frames`]): the scan and camera `index`'s image.
     pub fn frame(&self, n: usize, index: u8) -> Result<(Cloud, Image), CalibError> {
-        let name = self.frames.get(n).ok_or_else(|| CalibError::Input {
+        self.camera(index)?;
+        Ok((self.scan(n)?, self.image(n, index)?))
+    }
+
+    /// Frame `n`'s Velodyne scan.
+    pub fn scan(&self, n: usize) -> Result<Cloud, CalibError> {
+        read_velodyne_bin(&self.dir.join(format!("velodyne_points/data/{}.bin", self.name(n)?)))
+    }
+
+    /// Frame `n`'s rectified image from camera `index` (2 or 3).
+    pub fn image(&self, n: usize, index: u8) -> Result<Image, CalibError> {
+        self.camera(index)?;
+        read_image(&self.dir.join(format!("image_0{index}/data/{}.png", self.name(n)?)))
+    }
+
+    fn name(&self, n: usize) -> Result<&str, CalibError> {
+        self.frames.get(n).map(String::as_str).ok_or_else(|| CalibError::Input {
             reason: format!(
                 "{}: frame {n}, it has {} (0..={})",
                 self.dir.display(),
                 self.frames.len(),
                 self.frames.len() - 1
             ),
-        })?;
-        self.camera(index)?;
-        let cloud = read_velodyne_bin(&self.dir.join(format!("velodyne_points/data/{name}.bin")))?;
-        let image = read_image(&self.dir.join(format!("image_0{index}/data/{name}.png")))?;
-        Ok((cloud, image))
+        })
     }
 }
 

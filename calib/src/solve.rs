@@ -113,9 +113,10 @@ impl CalibResult {
 
 /// Projection of a camera-frame point with the Jacobian `∂(u, v)/∂p_c`, within the radius where the distortion
 /// polynomial is still monotonic (beyond it a far-off point could fold back into the image).
+#[derive(Debug, Clone)]
 pub struct Projector {
     pub c: CameraIntrinsics,
-    pub(crate) max_r2: f64,
+    max_r2: f64,
 }
 
 impl Projector {
@@ -564,11 +565,11 @@ pub fn calibrate_with_features(
             ),
         });
     }
+    if cfg.dense.enabled && !features.dense.is_empty() {
+        return dense_frames(&[features], &[edges], &proj, init, cfg, progress, start);
+    }
     let index = EdgeIndex::new(edges);
     let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
-    if cfg.dense.enabled && !features.dense.is_empty() {
-        return calibrate_dense(features, edges, &index, &proj, init, cfg, progress, start);
-    }
     // Starts: the initial guess, then the best distinct cells of the coarse pose search.
     let mut starts = vec![*init];
     let mut searched = false;
@@ -666,22 +667,6 @@ fn strans_of(c: &Matrix6<f64>) -> [f64; 3] {
     [3, 4, 5].map(|i| if c[(i, i)].is_nan() { f64::NAN } else { c[(i, i)].max(0.0).sqrt() })
 }
 
-/// The dense mode for one spinning-LiDAR frame ([`crate::dense`]), through [`dense_frames`].
-// The arguments are the shared state of `calibrate_with_features`, passed on rather than rebuilt.
-#[allow(clippy::too_many_arguments)]
-fn calibrate_dense(
-    features: &LidarFeatures,
-    edges: &ImageEdges,
-    _index: &EdgeIndex,
-    proj: &Projector,
-    init: &Isometry3<f64>,
-    cfg: &CalibConfig,
-    progress: &(dyn Fn(&str, f64) + Sync),
-    start: Instant,
-) -> Result<CalibResult, CalibError> {
-    dense_frames(&[features], &[edges], proj, init, cfg, progress, start)
-}
-
 /// Calibrates one extrinsic from several scans of a spinning LiDAR, each with the camera image taken with it (the
 /// rig moved between them: KITTI's frames, a walk's keyframes). The dense score is summed over the frames
 /// ([`crate::dense::DenseProblem::multi`]): structure that lines up in every frame outvotes what lines up in one
@@ -696,23 +681,44 @@ pub fn calibrate_frames(
     progress: &(dyn Fn(&str, f64) + Sync),
 ) -> Result<(CalibResult, Vec<LidarFeatures>, Vec<ImageEdges>), CalibError> {
     let start = Instant::now();
-    if frames.is_empty() {
-        return Err(CalibError::Input { reason: "no frames".into() });
-    }
     let mut features = Vec::with_capacity(frames.len());
     let mut edges = Vec::with_capacity(frames.len());
     for (k, (cloud, gray)) in frames.iter().enumerate() {
         progress(&format!("features of frame {} of {}", k + 1, frames.len()), 0.3 * k as f64 / frames.len() as f64);
-        if gray.width != intrinsics.width as usize || gray.height != intrinsics.height as usize {
+        features.push(extract_features(cloud, cfg, with_intensity)?);
+        edges.push(detect_image_edges(gray, &cfg.image)?);
+    }
+    let mut r = calibrate_frames_with_features(&features, &edges, intrinsics, init, cfg, progress)?;
+    r.seconds = start.elapsed().as_secs_f64();
+    Ok((r, features, edges))
+}
+
+/// [`calibrate_frames`] on extracted features (one per scan) and image edges (one per image, in the same order):
+/// the LiDAR side does not depend on the camera, so a stereo pair's two calibrations share it.
+pub fn calibrate_frames_with_features(
+    features: &[LidarFeatures],
+    edges: &[ImageEdges],
+    intrinsics: &CameraIntrinsics,
+    init: &Isometry3<f64>,
+    cfg: &CalibConfig,
+    progress: &(dyn Fn(&str, f64) + Sync),
+) -> Result<CalibResult, CalibError> {
+    let start = Instant::now();
+    if features.is_empty() || features.len() != edges.len() {
+        return Err(CalibError::Input {
+            reason: format!("{} scans and {} images: want one image per scan, ≥ 1", features.len(), edges.len()),
+        });
+    }
+    for (k, (f, e)) in features.iter().zip(edges).enumerate() {
+        if e.gray.width != intrinsics.width as usize || e.gray.height != intrinsics.height as usize {
             return Err(CalibError::Input {
                 reason: format!(
                     "frame {k}: the image is {}×{} but the camera model says {}×{}",
-                    gray.width, gray.height, intrinsics.width, intrinsics.height
+                    e.gray.width, e.gray.height, intrinsics.width, intrinsics.height
                 ),
             });
         }
-        let f = extract_features(cloud, cfg, with_intensity)?;
-        if f.dense.is_empty() && frames.len() > 1 {
+        if f.dense.is_empty() && features.len() > 1 {
             return Err(CalibError::Input {
                 reason: format!(
                     "frame {k}: several frames need ring clouds (a spinning LiDAR's scans; {} rings found here) — a \
@@ -721,19 +727,13 @@ pub fn calibrate_frames(
                 ),
             });
         }
-        features.push(f);
-        edges.push(detect_image_edges(gray, &cfg.image)?);
     }
-    let proj = Projector::new(intrinsics);
-    let mut r = if features[0].dense.is_empty() {
-        calibrate_with_features(&features[0], &edges[0], intrinsics, init, cfg, progress)?
-    } else {
-        let f: Vec<&LidarFeatures> = features.iter().collect();
-        let e: Vec<&ImageEdges> = edges.iter().collect();
-        dense_frames(&f, &e, &proj, init, cfg, progress, start)?
-    };
-    r.seconds = start.elapsed().as_secs_f64();
-    Ok((r, features, edges))
+    if features[0].dense.is_empty() {
+        return calibrate_with_features(&features[0], &edges[0], intrinsics, init, cfg, progress);
+    }
+    let f: Vec<&LidarFeatures> = features.iter().collect();
+    let e: Vec<&ImageEdges> = edges.iter().collect();
+    dense_frames(&f, &e, &Projector::new(intrinsics), init, cfg, progress, start)
 }
 
 /// The dense search over one or more frames and its basin test (see [`crate::config::DenseConfig`]): the winner

@@ -165,14 +165,28 @@ fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
     let (cfg, source) = crate::configs::calib(a.config.as_deref())?;
     cfg.validate(&source)?;
     let range = parse_range(&a.frames)?;
+    // The scans and their features are the LiDAR's, the same for both cameras: read and extracted once.
+    let drive = calib::kitti::KittiDrive::open(&a.kitti).context("--kitti")?;
+    let features = range
+        .clone()
+        .map(|i| Ok(calib::extract_features(&drive.scan(i).context("--frames")?, &cfg, true)?))
+        .collect::<Result<Vec<_>>>()?;
     let mut out = Vec::new();
     for (camera, init) in [(2u8, &a.init_left), (3, &a.init_right)] {
-        let init_t = io::read_extrinsic(init)
-            .with_context(|| format!("--init-{}", if camera == 2 { "left" } else { "right" }))?;
-        let (pairs, _, intrinsics, reference) = kitti_frames(&a.kitti, range.clone(), camera)?;
-        let (r, _, _) = calib::solve::calibrate_frames(&pairs, &intrinsics, &init_t, &cfg, true, &|_, _| {})
-            .with_context(|| format!("camera {camera}"))?;
-        out.push((camera, r, reference));
+        let side = if camera == 2 { "left" } else { "right" };
+        let init_t = io::read_extrinsic(init).with_context(|| format!("--init-{side}"))?;
+        let cam = drive.camera(camera)?;
+        let edges = range
+            .clone()
+            .map(|i| {
+                let gray = Gray::from_image(&drive.image(i, camera).context("--frames")?)?;
+                Ok(calib::detect_image_edges(&gray, &cfg.image)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let r =
+            calib::solve::calibrate_frames_with_features(&features, &edges, &cam.intrinsics, &init_t, &cfg, &|_, _| {})
+                .with_context(|| format!("camera {camera}"))?;
+        out.push((camera, r, cam.reference_t_camera_lidar));
     }
     let (l, r) = (&out[0], &out[1]);
     // The right camera in the left camera's frame, from the two calibrations and from the rig.
