@@ -310,7 +310,7 @@ mod tests {
 
     #[test]
     fn errors_name_the_key() {
-        let bad = DEFAULT_GAIT_TOML.replace("period = 0.4 ", "period = -1.0 ");
+        let bad = DEFAULT_GAIT_TOML.replace("period = 0.5 ", "period = -1.0 ");
         let e = GaitConfig::from_toml_str(&bad).unwrap_err().to_string();
         assert!(e.contains("walk.period"), "{e}");
         let bad = DEFAULT_GAIT_TOML.replace("qe = 1.0", "qe = 0.0");

@@ -21,6 +21,7 @@ pub const SHIPPED: &[(&str, &str)] = &[
     ("gait.toml", include_str!("../../config/gait.toml")),
     ("gait_bad.toml", include_str!("../../config/gait_bad.toml")),
     ("gait_baseline.toml", include_str!("../../config/gait_baseline.toml")),
+    ("gait_fast.toml", include_str!("../../config/gait_fast.toml")),
     ("physics.toml", include_str!("../../config/physics.toml")),
     ("sensors.toml", include_str!("../../config/sensors.toml")),
     ("lio.toml", include_str!("../../config/lio.toml")),

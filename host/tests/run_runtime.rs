@@ -348,12 +348,19 @@ fn replay_of_the_log_reproduces_the_odometry() {
 }
 
 /// `--physics`: the servos drive the rapier3d multibody. Standing stays up and reads the IMU; walking, the gyro
-/// feedback of gait.toml's `[balance]` keeps the multibody up and it really travels; the same walk open loop (the
+/// feedback of gait_fast.toml's `[balance]` keeps the multibody up and it really travels; the same walk open loop (the
 /// gains zeroed) falls, and the fall trips safety instead of going unnoticed.
 #[test]
 fn physics_twin_walks_with_balance_feedback_and_a_fall_trips_safety() {
     let dir = tempfile::tempdir().unwrap();
+    // The fast gait (5.5 cm at 0.4 s, the default before issue 25): it falls open loop, which the slower default
+    // does not (docs/walking.md), so the fall is there to be tripped on.
+    let g = humanoid_tests::workspace_root().join("config/gait.toml");
+    let fast = humanoid_tests::workspace_root().join("config/gait_fast.toml");
     let cfg = config(dir.path(), false, false, "");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    assert!(text.contains(&format!("gait = {g:?}")), "{text}");
+    std::fs::write(&cfg, text.replace(&format!("gait = {g:?}"), &format!("gait = {fast:?}"))).unwrap();
     let cfg = cfg.to_str().unwrap();
     let (o, stand) = run(&["--config", cfg, "--sim", "--physics", "--no-ros", "--duration", "4", "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -370,7 +377,7 @@ fn physics_twin_walks_with_balance_feedback_and_a_fall_trips_safety() {
     assert!(travelled > 0.3, "the multibody walked forward {travelled:.3} m: {closed}");
 
     // Open loop: the same gait with the [balance] gains zeroed.
-    let gait = std::fs::read_to_string(humanoid_tests::workspace_root().join("config/gait.toml")).unwrap();
+    let gait = std::fs::read_to_string(&fast).unwrap();
     let open_loop: String = gait
         .lines()
         .map(|l| if l.starts_with("ankle_roll") || l.starts_with("hip_roll") { "# gain removed" } else { l })
@@ -380,8 +387,7 @@ fn physics_twin_walks_with_balance_feedback_and_a_fall_trips_safety() {
     let gait_path = dir.path().join("gait_open_loop.toml");
     std::fs::write(&gait_path, open_loop).unwrap();
     let text = std::fs::read_to_string(cfg).unwrap();
-    let g = humanoid_tests::workspace_root().join("config/gait.toml");
-    let text = text.replace(&format!("gait = {g:?}"), &format!("gait = {gait_path:?}"));
+    let text = text.replace(&format!("gait = {fast:?}"), &format!("gait = {gait_path:?}"));
     let cfg_open = dir.path().join("host_open_loop.toml");
     std::fs::write(&cfg_open, text).unwrap();
     let (o, open) = run(&[&["--config", cfg_open.to_str().unwrap()][..], &walk].concat());

@@ -204,9 +204,11 @@ fn f(v: &serde_json::Value, key: &str) -> f64 {
     v[key].as_f64().unwrap_or_else(|| panic!("{key} in {v}"))
 }
 
-/// Twenty steps of the default gait (5.5 cm, gyro feedback on) walk on the physics without falling and cover the
-/// issue's 0.8 m (the plan is 1.1 m: the feet slip and the servos lag, see the README); the log has the IMU and the
-/// truth beside the walk's topics, and the command says where the log and the plot went.
+/// Twenty steps of the default gait (3.5 cm at 0.5 s, gyro feedback on) walk on the physics without falling,
+/// within the servos' torque (issue 25: every servo below 0.9 of stall; 0.81 measured) and cover 0.42 m (0.51 m
+/// measured; the plan is 0.68 m: the feet slip and the servos lag, docs/walking.md; the 5.5 cm gait that covered
+/// issue 6's 0.8 m is gait_fast.toml, which falls in the sweep's worlds); the log has the IMU and the truth beside
+/// the walk's topics, and the command says where the log and the plot went.
 #[test]
 fn physics_walk_of_twenty_steps_covers_the_distance_without_falling() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -217,11 +219,11 @@ fn physics_walk_of_twenty_steps_covers_the_distance_without_falling() {
     assert_eq!(v["fell"], false, "{v}");
     assert!(v["fall"].is_null() && v["fall_detection"] == "imu", "no false alarm from the IMU: {v}");
     assert_eq!(v["steps"], 20, "{v}");
-    assert!(f(&v, "distance_m") >= 0.8, "{v}");
+    assert!(f(&v, "distance_m") >= 0.42, "{v}");
     assert!(f(&v, "peak_tilt_deg") < 12.0, "{v}");
     assert_eq!(v["balance"], true, "{v}");
     assert!(f(&v, "heading_drift_deg").abs() < 20.0, "{v}");
-    assert!(f(&v, "max_servo_load") > 0.05 && f(&v, "max_servo_load") <= 1.0, "{v}");
+    assert!(f(&v, "max_servo_load") > 0.05 && f(&v, "max_servo_load") < 0.9, "{v}");
     assert!(f(&v, "max_servo_temp_c") >= 25.0 && f(&v, "max_servo_temp_c") < 70.0, "{v}");
     assert!(err.contains(&format!("log: {mcap_s}")) && err.contains(&format!("plot: {plot_s}")), "{err}");
     let summary = msgs::McapSummary::read(&mcap).expect("an MCAP file");
@@ -254,14 +256,18 @@ fn physics_walk_survives_a_lateral_push() {
     assert_eq!(v["fell"], false, "{v}");
 }
 
-/// The gyro feedback is what keeps gaits near the default up: 4.5 and 5 cm steps at 0.4 and 0.42 s periods walk 20
-/// steps with it (4 of 4 when tuned; at least 3 asserted) and fall without it (4 of 4; at most 1 asserted).
+/// The gyro feedback is what keeps the fast gaits up (gait_fast.toml, the default before issue 25, ZMP reference on
+/// the foot centre): 4.5 and 5 cm steps at 0.4 and 0.42 s periods walk 20 steps with it (4 of 4 when tuned; at
+/// least 3 asserted) and fall without it (4 of 4; at most 1 asserted). (Near the slower default every gait tried
+/// walks either way: docs/walking.md.)
 #[test]
 fn physics_walk_gyro_feedback_keeps_nearby_gaits_up() {
+    let fast = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/gait_fast.toml");
     let mut up = [0usize; 2];
     for (i, balance) in ["on", "off"].into_iter().enumerate() {
         for (length, period) in [("0.045", "0.4"), ("0.045", "0.42"), ("0.05", "0.4"), ("0.05", "0.42")] {
-            let args = ["--steps", "20", "--step-length", length, "--period", period, "--balance", balance];
+            let args =
+                ["--config", fast, "--steps", "20", "--step-length", length, "--period", period, "--balance", balance];
             let (v, _) = physics_walk(&args);
             assert_eq!(v["balance"], balance == "on", "{v}");
             if v["fell"] == false {
@@ -300,6 +306,9 @@ fn imu_fall_detection_agrees_with_the_physics_truth() {
         vec!["--config".into(), cfg("gait_bad.toml")],
         vec!["--steps".into(), "10".into(), "--push".into(), "1.2@3".into()],
         vec!["--steps".into(), "10".into(), "--push".into(), "-1.2@3".into()],
+        // The slower default survives −1.2 N·s at 3 s (the sweep: 21 % of phases at 1.2); these fell it.
+        vec!["--steps".into(), "10".into(), "--push".into(), "2.0@3".into()],
+        vec!["--steps".into(), "10".into(), "--push".into(), "-2.0@3".into()],
     ];
     for impulse in ["0.25", "-0.25", "0.4", "-0.4"] {
         for at in ["2", "3", "4"] {

@@ -38,7 +38,9 @@ fn a_slow_gait_walks_where_the_centred_zmp_falls_and_every_model_error_runs() {
     let dir = tempfile::tempdir().unwrap();
     // Walking in place at 0.5 s (the issue's slow gait fell 4–11 s in, at every step length).
     let nominal = "steps = 12\nstep_length = [0.0]\nperiod = [0.5]\n";
-    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/gait.toml")).unwrap();
+    // The gait the finding was made on (the default before issue 25: 1.5 cm foot lift; the shipped default's 1.2 cm
+    // walks in place at 0.5 s with the ZMP reference on the centre as well).
+    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/gait_fast.toml")).unwrap();
     let with_offset = |oy: f64| {
         let text = shipped
             .lines()
@@ -76,6 +78,12 @@ fn a_slow_gait_walks_where_the_centred_zmp_falls_and_every_model_error_runs() {
     assert!(results.iter().all(|r| r["max_servo_load"].as_f64().unwrap() > 0.1), "the servos carried the robot");
     assert_eq!(v["push_curve"].as_array().unwrap().len(), 1, "{v}");
     assert!(v["stop_survival"].is_number(), "{v}");
+    // The issue-25 floors on this world (3° slope and every other error): the default gait walks, within the
+    // servos' torque (0.88 of stall measured), survives the 0.3 N·s push at both phases and stops from both.
+    assert_eq!(v["default_gait_survival"], 1.0, "{v}");
+    assert!(v["default_gait_max_load"].as_f64().unwrap() < 0.9, "{v}");
+    assert_eq!(v["push_curve"][0][1], 1.0, "{v}");
+    assert_eq!(v["stop_survival"], 1.0, "{v}");
     let img = image::open(&png).expect("a PNG").to_rgb8();
     assert_eq!(img.dimensions(), (1600, 700), "heat map and push curve side by side");
     let mut colours: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();

@@ -662,7 +662,10 @@ fn draw_sweep(
         HeatMap { title: &title, x_label: "period [s]", y_label: "step length [cm]", xs: &xs, ys: &ys, cells: &cells };
     let now: Vec<(f64, f64)> = r.push_curve.iter().map(|p| (p[0], p[1])).collect();
     let before: Vec<(f64, f64)> = compare.map_or(Vec::new(), |c| c.push_curve.iter().map(|p| (p[0], p[1])).collect());
-    let before_label = compare_name.map_or(String::new(), |p| p.display().to_string());
+    // The file's name, not its path: a legend holds a few words.
+    let before_label = compare_name.map_or(String::new(), |p| {
+        p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+    });
     let mut curves = Vec::new();
     if !now.is_empty() {
         curves.push(Curve { label: "this gait", points: &now, colour: plotters::style::RGBColor(0, 90, 200) });
