@@ -45,7 +45,13 @@ fn twins(dir: &Path, faults: &[&str], duration: &str) -> (Child, Value) {
 
 fn host_toml(dir: &Path, imu: &str, camera: bool) -> std::path::PathBuf {
     let gait = std::fs::read_to_string(humanoid_tests::workspace_root().join("config/gait.toml")).unwrap();
-    let gait = gait.replace("ankle_roll = 0.15", "ankle_roll = 0.0").replace("hip_roll = -0.05", "hip_roll = 0.0");
+    // The gyro gains zeroed, whatever they are: on the kinematic twin the feedback only tilts the model it measures.
+    let gait: String = gait
+        .lines()
+        .map(|l| if l.starts_with("ankle_roll") || l.starts_with("hip_roll") { "# gain removed" } else { l })
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(gait.contains("# gain removed"), "the shipped gait has roll feedback to remove");
     std::fs::write(dir.join("gait.toml"), gait).unwrap();
     let p = dir.join("host.toml");
     std::fs::write(
