@@ -46,12 +46,7 @@ fn twins(dir: &Path, faults: &[&str], duration: &str) -> (Child, Value) {
 fn host_toml(dir: &Path, imu: &str, camera: bool) -> std::path::PathBuf {
     let gait = std::fs::read_to_string(humanoid_tests::workspace_root().join("config/gait.toml")).unwrap();
     // The gyro gains zeroed, whatever they are: on the kinematic twin the feedback only tilts the model it measures.
-    let gait: String = gait
-        .lines()
-        .map(|l| if l.starts_with("ankle_roll") || l.starts_with("hip_roll") { "# gain removed" } else { l })
-        .collect::<Vec<_>>()
-        .join("\n");
-    assert!(gait.contains("# gain removed"), "the shipped gait has roll feedback to remove");
+    let gait = humanoid_tests::without_roll_feedback(&gait);
     std::fs::write(dir.join("gait.toml"), gait).unwrap();
     let p = dir.join("host.toml");
     std::fs::write(

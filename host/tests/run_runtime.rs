@@ -378,11 +378,7 @@ fn physics_twin_walks_with_balance_feedback_and_a_fall_trips_safety() {
 
     // Open loop: the same gait with the [balance] gains zeroed.
     let gait = std::fs::read_to_string(&fast).unwrap();
-    let open_loop: String = gait
-        .lines()
-        .map(|l| if l.starts_with("ankle_roll") || l.starts_with("hip_roll") { "# gain removed" } else { l })
-        .collect::<Vec<_>>()
-        .join("\n");
+    let open_loop = humanoid_tests::without_roll_feedback(&gait);
     assert_ne!(open_loop, gait, "the shipped gait has roll feedback");
     let gait_path = dir.path().join("gait_open_loop.toml");
     std::fs::write(&gait_path, open_loop).unwrap();

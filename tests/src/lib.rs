@@ -25,6 +25,18 @@ pub fn host_toml(dir: &Path, extra: &str) -> PathBuf {
     p
 }
 
+/// A gait file's text with its roll gyro gains (`ankle_roll`, `hip_roll` of `[balance]`) removed, whatever their
+/// values: the same gait open loop. Panics if there were none to remove.
+pub fn without_roll_feedback(gait: &str) -> String {
+    let open: String = gait
+        .lines()
+        .map(|l| if l.starts_with("ankle_roll") || l.starts_with("hip_roll") { "# gain removed" } else { l })
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(open.contains("# gain removed"), "the gait has roll feedback to remove");
+    open
+}
+
 /// `../shared` beside the project root: read-only reference data.
 pub fn shared_dir() -> PathBuf {
     workspace_root().join("..").join("shared")
