@@ -360,7 +360,9 @@ pub struct DenseConfig {
     /// (every other point), each searched from the result on the finest map, must end within
     /// `holdout_agree_deg`/`holdout_agree_m` of it; the score must fall by ≥ `min_sharpness` of its value
     /// `sharpness_probe_deg` away about every camera axis; and the result must lie within
-    /// `init_sigma_deg`/`init_sigma_m` × 3 of the guess (its stated uncertainty).
+    /// `init_sigma_deg`/`init_sigma_m` × 3 of the guess (its stated uncertainty). A translation axis the data
+    /// leave open keeps the guess's value, and is accepted only when `init_sigma_m` ≤ `max_translation_sigma_m`
+    /// (the guess's translation known that well, e.g. from CAD); otherwise the run cannot decide.
     pub holdout_agree_deg: f64,
     pub holdout_agree_m: f64,
     pub min_sharpness: f64,
@@ -399,15 +401,15 @@ impl Default for DenseConfig {
             background_reach: 3.0,
             translation: false,
             translation_along_axis: false,
-            grid_deg: 3.0,
-            grid_step_deg: 0.5,
+            grid_deg: 6.0,
+            grid_step_deg: 1.0,
             starts: 5,
             agree_deg: 0.1,
             agree_m: 0.01,
             multi_frame_translation: true,
             max_translation_sigma_m: 0.03,
             translation_probe_m: 0.05,
-            min_translation_sharpness: 0.01,
+            min_translation_sharpness: 0.02,
             holdout_agree_deg: 0.3,
             holdout_agree_m: 0.05,
             min_sharpness: 0.05,
@@ -429,6 +431,7 @@ pub struct CalibConfig {
     pub image: ImageConfig,
     pub solver: SolverConfig,
     pub online: OnlineConfig,
+    pub depth: crate::depth::DepthConfig,
 }
 
 /// Deserializes TOML text; a failure reads "key `a.b`: <what serde says> (line L, column C)", an unknown field named
@@ -612,6 +615,7 @@ impl CalibConfig {
             return Err(err("solver.starts", format!("{} must be >= 1", s.starts)));
         }
         pos("solver.occlusion_cell_px", s.occlusion_cell_px)?;
+        self.depth.validate(source)?;
         Ok(())
     }
 }

@@ -2,8 +2,9 @@
 //! its rectified colour images (`image_02` left, `image_03` right) and the day's calibration files, read by KITTI's
 //! own convention (`[u v 1]ᵀ ~ P_rect_0x · R_rect_00 · Tr_velo_to_cam · X`): the rectified cameras are pinholes
 //! without distortion, and the rigid `T_camera_lidar` of camera x is `[I | K⁻¹·P_rect_0x[:,3]] · R_rect_00 ·
-//! Tr_velo_to_cam`. The dataset's calibration is a reference to compare a result with (a per-day estimate, not a
-//! survey), never an input to the solver.
+//! Tr_velo_to_cam`. The dataset's LiDAR–camera calibration is a reference to compare a result with (a per-day
+//! estimate, not a survey), never an input to the solver; the cameras' own (intrinsics, the stereo pair's
+//! rectification and baseline) is an input, as a camera model is.
 
 use std::path::{Path, PathBuf};
 
@@ -12,6 +13,7 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vect
 
 use crate::CalibError;
 use crate::cloud::Cloud;
+use crate::depth::{DepthFrame, DepthSource};
 use crate::io::{fmt_err, read_image};
 
 /// Reads a KITTI Velodyne scan: little-endian float32 `x y z reflectance` per point (reflectance 0–1 as KITTI
@@ -183,6 +185,44 @@ impl KittiDrive {
     pub fn image(&self, n: usize, index: u8) -> Result<Image, CalibError> {
         self.camera(index)?;
         read_image(&self.dir.join(format!("image_0{index}/data/{}.png", self.name(n)?)))
+    }
+
+    /// Frame `n`'s camera depth for camera `index`: the scan's points and the rectified pair, this camera's image
+    /// and the other's, with the other camera's offset along this one's x from the day's rectification
+    /// (`P_rect_02`, `P_rect_03`: a stereo rig's own calibration, not the LiDAR–camera extrinsic being
+    /// estimated). Refused unless the two rectified cameras share their intrinsics and rotation.
+    pub fn depth_frame(&self, n: usize, index: u8) -> Result<DepthFrame, CalibError> {
+        let this = self.camera(index)?;
+        let other = self.camera(if index == 2 { 3 } else { 2 })?;
+        let rel = other.reference_t_camera_lidar * this.reference_t_camera_lidar.inverse();
+        let (a, b) = (&this.intrinsics, &other.intrinsics);
+        let v = rel.translation.vector;
+        // KITTI's P_rect_03 puts camera 3 2.8 mm below camera 2's row line (at 5 m a 0.4 px row shift, which the
+        // 9×9 patches absorb): a few millimetres across the baseline are a rectified pair still.
+        if rel.rotation.angle() > 1e-6
+            || v.y.abs() > 5e-3
+            || v.z.abs() > 5e-3
+            || (a.fx, a.fy, a.cx, a.cy, a.width, a.height) != (b.fx, b.fy, b.cx, b.cy, b.width, b.height)
+        {
+            return Err(CalibError::Input {
+                reason: format!(
+                    "{}: cameras {} and {} are not a rectified pair (other camera at {:.4} {:.4} {:.4} m, turned \
+                     {:.2e} rad; or their intrinsics differ)",
+                    self.dir.display(),
+                    this.index,
+                    other.index,
+                    v.x,
+                    v.y,
+                    v.z,
+                    rel.rotation.angle()
+                ),
+            });
+        }
+        let left = crate::io::Gray::from_image(&self.image(n, this.index)?)?;
+        let right = crate::io::Gray::from_image(&self.image(n, other.index)?)?;
+        let points = self.scan(n)?.points.iter().map(|p| p.p()).collect();
+        // A point at x in this camera is at x + v.x in the other: the other camera sits at −v.x along this x.
+        Ok(DepthFrame::new(points, DepthSource::Stereo { left, right, baseline_m: -v.x }))
     }
 
     fn name(&self, n: usize) -> Result<&str, CalibError> {

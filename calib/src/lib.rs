@@ -7,7 +7,8 @@
 //! contour-length filtering); matching and solving (point-to-line residuals, Eq. 5–6, Levenberg–Marquardt on SE(3)
 //! with a robust loss, coarse-to-fine gates and a rotation search); for one spinning-LiDAR frame, the dense
 //! correspondence-free score of ring steps against the image's inverse distance transform ([`dense`], rotation
-//! only by default); and the online recalibrator ([`online`]).
+//! only by default); the optical axis from the camera's own depth, a rectified stereo pair or a depth image
+//! ([`depth`]), which edges cannot fix; and the online recalibrator ([`online`]).
 //!
 //! It sees only data (`msgs`) and the robot model (`kinematics`, for the head chain): it must not know the simulator,
 //! the servos or where the data came from, so it can never peek at ground truth.
@@ -15,6 +16,7 @@
 pub mod cloud;
 pub mod config;
 pub mod dense;
+pub mod depth;
 pub mod edges2d;
 pub mod features;
 pub mod io;

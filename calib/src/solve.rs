@@ -26,6 +26,7 @@ use rayon::prelude::*;
 use crate::CalibError;
 use crate::cloud::Cloud;
 use crate::config::{CalibConfig, SolverConfig};
+use crate::depth::DepthFrame;
 use crate::edges2d::{ImageEdges, detect_image_edges};
 use crate::features::{EdgeKind, EdgePoint, LidarFeatures, extract_features};
 use crate::io::Gray;
@@ -75,8 +76,14 @@ pub struct CalibResult {
     /// (an unobservable axis keeps the guess's value).
     pub translation_sigma_m: [f64; 3],
     pub translation_observable: [bool; 3],
+    /// The dense mode with several frames: how much the score falls over ±`translation_probe_m` along each camera
+    /// axis with the rotation re-optimised, as a share of its value (NaN where not measured).
+    pub translation_fall: [f64; 3],
     /// The basin test's checks, each passed or not, with what it measured; `converged` is all of them.
     pub checks: Vec<Check>,
+    /// With the camera's depth (a stereo pair, a depth image): the optical-axis offset it measured in each round
+    /// (first at the edges' own result, then after each search with the axis held). Empty without depth.
+    pub depth: Vec<crate::depth::AxisOffset>,
 }
 
 /// One check of the basin test (see [`crate::config::DenseConfig`]).
@@ -566,7 +573,7 @@ pub fn calibrate_with_features(
         });
     }
     if cfg.dense.enabled && !features.dense.is_empty() {
-        return dense_frames(&[features], &[edges], &proj, init, cfg, progress, start);
+        return dense_frames(&[features], &[edges], &proj, init, cfg, None, progress, start);
     }
     let index = EdgeIndex::new(edges);
     let occl = (!features.occluders.is_empty()).then_some(features.occluders.as_slice());
@@ -647,6 +654,8 @@ pub fn calibrate_with_features(
         frames: 1,
         translation_sigma_m: strans_of(&covariance),
         translation_observable: [true; 3],
+        translation_fall: [f64::NAN; 3],
+        depth: Vec::new(),
         checks: vec![
             Check {
                 name: "residual",
@@ -678,6 +687,7 @@ pub fn calibrate_frames(
     init: &Isometry3<f64>,
     cfg: &CalibConfig,
     with_intensity: bool,
+    depth: Option<&[DepthFrame]>,
     progress: &(dyn Fn(&str, f64) + Sync),
 ) -> Result<(CalibResult, Vec<LidarFeatures>, Vec<ImageEdges>), CalibError> {
     let start = Instant::now();
@@ -688,19 +698,22 @@ pub fn calibrate_frames(
         features.push(extract_features(cloud, cfg, with_intensity)?);
         edges.push(detect_image_edges(gray, &cfg.image)?);
     }
-    let mut r = calibrate_frames_with_features(&features, &edges, intrinsics, init, cfg, progress)?;
+    let mut r = calibrate_frames_with_features(&features, &edges, intrinsics, init, cfg, depth, progress)?;
     r.seconds = start.elapsed().as_secs_f64();
     Ok((r, features, edges))
 }
 
 /// [`calibrate_frames`] on extracted features (one per scan) and image edges (one per image, in the same order):
-/// the LiDAR side does not depend on the camera, so a stereo pair's two calibrations share it.
+/// the LiDAR side does not depend on the camera, so a stereo pair's two calibrations share it. `depth`, one per
+/// frame where the input has the camera's own depth (a rectified stereo pair, an RGB-D depth image), fixes the
+/// translation along the optical axis ([`crate::depth`]); the edges then search the rest with it held.
 pub fn calibrate_frames_with_features(
     features: &[LidarFeatures],
     edges: &[ImageEdges],
     intrinsics: &CameraIntrinsics,
     init: &Isometry3<f64>,
     cfg: &CalibConfig,
+    depth: Option<&[DepthFrame]>,
     progress: &(dyn Fn(&str, f64) + Sync),
 ) -> Result<CalibResult, CalibError> {
     let start = Instant::now();
@@ -733,7 +746,14 @@ pub fn calibrate_frames_with_features(
     }
     let f: Vec<&LidarFeatures> = features.iter().collect();
     let e: Vec<&ImageEdges> = edges.iter().collect();
-    dense_frames(&f, &e, &Projector::new(intrinsics), init, cfg, progress, start)
+    if let Some(d) = depth
+        && d.len() != features.len()
+    {
+        return Err(CalibError::Input {
+            reason: format!("{} frames of camera depth for {} scans: want one per scan", d.len(), features.len()),
+        });
+    }
+    dense_frames(&f, &e, &Projector::new(intrinsics), init, cfg, depth, progress, start)
 }
 
 /// The dense search over one or more frames and its basin test (see [`crate::config::DenseConfig`]): the winner
@@ -748,15 +768,22 @@ fn dense_frames(
     proj: &Projector,
     init: &Isometry3<f64>,
     cfg: &CalibConfig,
+    depth: Option<&[DepthFrame]>,
     progress: &(dyn Fn(&str, f64) + Sync),
     start: Instant,
 ) -> Result<CalibResult, CalibError> {
     let s = &cfg.solver;
     let n = features.len();
+    let depth = depth.filter(|f| cfg.depth.enabled && !f.is_empty());
     let mut d = cfg.dense.clone();
     if n > 1 && d.multi_frame_translation {
         d.translation = true;
         d.translation_along_axis = true;
+    }
+    // With the camera's depth the optical axis is the depth's: the edge score searches the rest with it held
+    // (along it the score has a sharp wrong optimum on real streets, see crate::depth).
+    if depth.is_some() {
+        d.translation_along_axis = false;
     }
     progress("dense edge maps", 0.3);
     let images: Vec<crate::dense::DenseImage> =
@@ -776,13 +803,62 @@ fn dense_frames(
             ),
         });
     }
+    let last = d.levels.len().saturating_sub(1);
+    // From the middle level on: the spread of a subset's optimum about the result, not a new global search.
+    let mid = d.levels.len() / 2;
+    // Depth only once the edges have found the rotation: at a guess turned by degrees the LiDAR's points fall on
+    // other surfaces' pixels and their disparities say nothing of the axis (measured: shifts of ±50 cm that turned
+    // the search 5° away).
+    let mut depth_log = Vec::new();
+    let mut depth_error = None;
     progress("dense search", 0.4);
     let sol = problem.solve(init);
     let best = sol.outcomes[sol.best].clone();
     let mut t = best.t;
-    let last = d.levels.len().saturating_sub(1);
-    // From the middle level on: the spread of a subset's optimum about the result, not a new global search.
-    let mid = d.levels.len() / 2;
+    // Then depth and edges in turn: the axis set from depth, the rest searched again with it held, until a
+    // round moves it by < 2 mm (four rounds at most). The last round's depth is applied without a further search
+    // (a shift of a few cm along the axis moves the edges a fraction of a pixel). `depth_z` holds each round's
+    // axis position, their spread a part of the σ.
+    let mut depth_z = Vec::new();
+    if let (Some(df), None) = (depth, &depth_error) {
+        for round in 0..4 {
+            match crate::depth::optical_axis_offset(df, proj, &t, &cfg.depth) {
+                // Applied only when the depth itself is sure of it (σ within 3× what the check needs, not at
+                // the end of the searched range).
+                Ok(o)
+                    if o.sigma_m > 3.0 * cfg.depth.max_sigma_m || o.offset_m.abs() >= 0.9 * cfg.depth.max_offset_m =>
+                {
+                    depth_error = Some(format!(
+                        "no sure estimate at the edges' result: {:+.1} cm ± {:.1} cm from {} matches",
+                        100.0 * o.offset_m,
+                        100.0 * o.sigma_m,
+                        o.matches
+                    ));
+                    depth_log.push(o);
+                    break;
+                }
+                Ok(o) => {
+                    let e = o.offset_m;
+                    depth_log.push(o);
+                    t = shift_along_axis(&t, -e);
+                    depth_z.push(t.translation.vector.z);
+                    if e.abs() < 0.002 || round == 3 {
+                        break;
+                    }
+                    t = problem.search_from(&t, mid, false).t;
+                }
+                Err(e) => {
+                    depth_error = Some(e.to_string());
+                    break;
+                }
+            }
+        }
+    }
+    // The σ of the axis: the depth's own, or the last two rounds' disagreement if larger.
+    if let (Some(o), [.., a, b]) = (depth_log.last_mut(), depth_z.as_slice()) {
+        o.sigma_m = o.sigma_m.max((a - b).abs() / 2.0);
+    }
+    let depth_final = depth_log.last().filter(|_| depth.is_some() && depth_error.is_none()).cloned();
     let translation = d.translation;
     let mut sigma = [f64::NAN; 3];
     let mut observable = [translation; 3];
@@ -798,6 +874,10 @@ fn dense_frames(
             *sg = var.sqrt();
             observable[ax] = *sg <= d.max_translation_sigma_m && fall[ax] >= d.min_translation_sharpness;
         }
+        if let Some(o) = &depth_final {
+            sigma[2] = o.sigma_m;
+            observable[2] = o.sigma_m <= cfg.depth.max_sigma_m;
+        }
         translation_fall = Some(fall);
         if observable.iter().any(|o| !o) {
             // The unobservable axes keep the guess's value (turned with the camera), and the rotation settles.
@@ -810,45 +890,111 @@ fn dense_frames(
             }
             t = Isometry3::from_parts(v.into(), t.rotation);
             t = problem.search_from(&t, last.saturating_sub(1), true).t;
+            // The depth's axis where the result now is (the rotation settled again), its σ kept from the rounds.
+            if let (Some(df), Some(before)) = (depth, &depth_final)
+                && observable[2]
+                && let Ok(mut o) = crate::depth::optical_axis_offset(df, proj, &t, &cfg.depth)
+            {
+                t = shift_along_axis(&t, -o.offset_m);
+                o.sigma_m = o.sigma_m.max(before.sigma_m);
+                depth_log.push(o);
+            }
         }
+    }
+    if n < 3
+        && let Some(o) = &depth_final
+    {
+        sigma[2] = o.sigma_m;
+        observable[2] = o.sigma_m <= cfg.depth.max_sigma_m;
     }
     progress("basin test", 0.85);
     let need = s.min_agreeing.min(sol.outcomes.len());
     let mut checks = Vec::new();
-    if let Some(fall) = translation_fall {
-        let names = ["x (right)", "y (down)", "z (forward)"];
-        let weak: Vec<String> = (0..3)
-            .filter(|&ax| !observable[ax])
-            .map(|ax| {
-                format!(
-                    "{}: the score falls {:.2} % over ±{} m, 1σ {:.3} m",
-                    names[ax],
-                    100.0 * fall[ax],
-                    d.translation_probe_m,
-                    sigma[ax]
-                )
-            })
-            .collect();
-        checks.push(Check {
-            name: "translation observable",
-            passed: weak.is_empty(),
-            detail: if weak.is_empty() {
-                format!(
-                    "every camera axis: the score falls ≥ {:.1} % over ±{} m and the leave-one-frame-out 1σ ≤ {} m",
-                    100.0 * d.min_translation_sharpness,
-                    d.translation_probe_m,
-                    d.max_translation_sigma_m
-                )
-            } else {
-                format!(
-                    "these frames do not fix the translation along camera {} (need a fall ≥ {:.1} % and 1σ ≤ {} m): \
-                     move the rig so the scene's depth and direction vary, or give more frames",
-                    weak.join("; "),
-                    100.0 * d.min_translation_sharpness,
-                    d.max_translation_sigma_m
-                )
-            },
-        });
+    // An axis the data does not fix keeps --init's value: acceptable only when the guess's own stated σ is as
+    // tight as the data would have had to be (a lever arm from CAD); otherwise that axis is the guess's error,
+    // up to its σ, and writing it as calibrated would be a confident answer the data never gave.
+    // Where the depth does not fix the axis but the guess states it as tight as the data would have had to (a
+    // CAD lever arm), the axis is the guess's — unless the depth says the guess is off by more than both σ allow.
+    let mut depth_fallback = None;
+    if depth.is_some() && d.init_sigma_m <= d.max_translation_sigma_m {
+        let kept = t.rotation * init.rotation.inverse() * init.translation.vector;
+        let sure = depth_log.last().filter(|_| depth_error.is_none()).filter(|o| o.sigma_m <= cfg.depth.max_sigma_m);
+        if sure.is_none() {
+            // The depth's own reading of the guess's axis: where the rounds put it, against the guess's.
+            let gap = (t.translation.vector.z - kept.z).abs();
+            let sd = depth_log.last().map_or(f64::INFINITY, |o| o.sigma_m);
+            let agrees = depth_error.is_some() || gap <= 3.0 * (sd * sd + d.init_sigma_m * d.init_sigma_m).sqrt();
+            let mut v = t.translation.vector;
+            v.z = kept.z;
+            t = problem.search_from(&Isometry3::from_parts(v.into(), t.rotation), last.saturating_sub(1), true).t;
+            sigma[2] = d.init_sigma_m;
+            depth_fallback = Some((agrees, gap, sd));
+        }
+    }
+    let names = ["x (right)", "y (down)", "z (forward)"];
+    let kept: Vec<usize> = (0..3).filter(|&ax| !(observable[ax] || ax == 2 && depth_final.is_some())).collect();
+    let init_tight = d.init_sigma_m <= d.max_translation_sigma_m;
+    if init_tight {
+        for &ax in &kept {
+            sigma[ax] = d.init_sigma_m;
+        }
+    }
+    let describe = |ax: usize| match translation_fall {
+        Some(fall) => format!(
+            "{}: the score falls {:.2} % over ±{} m, 1σ {:.3} m",
+            names[ax],
+            100.0 * fall[ax],
+            d.translation_probe_m,
+            sigma[ax]
+        ),
+        None => format!("{}: not searched ({} frame{})", names[ax], n, if n == 1 { "" } else { "s" }),
+    };
+    let weak: Vec<String> = kept.iter().map(|&ax| describe(ax)).collect();
+    checks.push(Check {
+        name: "translation observable",
+        passed: kept.is_empty() || init_tight,
+        detail: if kept.is_empty() {
+            format!(
+                "every camera axis: the score falls ≥ {:.1} % over ±{} m and the leave-one-frame-out 1σ ≤ {} m{}",
+                100.0 * d.min_translation_sharpness,
+                d.translation_probe_m,
+                d.max_translation_sigma_m,
+                if depth_final.is_some() { " (z: from depth)" } else { "" }
+            )
+        } else if init_tight {
+            format!(
+                "camera {} kept from --init, whose stated 1σ {} m is within {} m",
+                weak.join("; "),
+                d.init_sigma_m,
+                d.max_translation_sigma_m
+            )
+        } else {
+            format!(
+                "the data do not fix the translation along camera {} (need a fall ≥ {:.1} % and 1σ ≤ {} m over ≥ 3 \
+                 frames); it would be --init's, whose stated 1σ is {} m: give more frames where the scene's depth \
+                 and direction vary, or state a tighter --init-sigma-m if the guess's translation is known (CAD)",
+                weak.join("; "),
+                100.0 * d.min_translation_sharpness,
+                d.max_translation_sigma_m,
+                d.init_sigma_m
+            )
+        },
+    });
+    if let Some(df) = depth {
+        let mut c = depth_check(df, &depth_log, depth_error.as_deref(), &cfg.depth);
+        if let Some((agrees, gap, sd)) = depth_fallback {
+            c.passed = agrees;
+            c.detail = format!(
+                "{}; so the axis is kept from --init (stated 1σ {} m), which the depth {} ({:.1} cm from where it \
+                 puts it, σ {:.1} cm)",
+                c.detail,
+                d.init_sigma_m,
+                if agrees { "does not contradict" } else { "contradicts" },
+                100.0 * gap,
+                100.0 * sd
+            );
+        }
+        checks.push(c);
     }
     let peak = problem.search_from(&t, last, !observable.iter().all(|o| *o)).peak_share;
     checks.push(Check {
@@ -958,12 +1104,62 @@ fn dense_frames(
         iterations: best.moves,
         seconds: start.elapsed().as_secs_f64(),
         method: "dense",
-        translation_estimated: translation && observable.iter().any(|o| *o),
+        translation_estimated: observable.iter().any(|o| *o),
         frames: n,
         translation_sigma_m: sigma,
         translation_observable: observable,
+        translation_fall: translation_fall.unwrap_or([f64::NAN; 3]),
         checks,
+        depth: depth_log,
     })
+}
+
+/// `t` with the camera moved `dz` along its optical axis (the translation's z in the camera frame).
+fn shift_along_axis(t: &Isometry3<f64>, dz: f64) -> Isometry3<f64> {
+    let mut v = t.translation.vector;
+    v.z += dz;
+    Isometry3::from_parts(v.into(), t.rotation)
+}
+
+/// The basin test's check of the optical axis against the camera's depth: measured (enough textured matches) and
+/// precise (σ ≤ `max_sigma_m`, the rounds' disagreement included).
+fn depth_check(
+    frames: &[DepthFrame],
+    log: &[crate::depth::AxisOffset],
+    error: Option<&str>,
+    cfg: &crate::depth::DepthConfig,
+) -> Check {
+    let kind = match frames.first().map(|f| &f.source) {
+        Some(crate::depth::DepthSource::Stereo { .. }) => "stereo depth",
+        _ => "the depth image",
+    };
+    let (Some(o), None) = (log.last(), error) else {
+        return Check {
+            name: "optical axis from depth",
+            passed: false,
+            detail: format!("{kind} gave no estimate: {}", error.unwrap_or("no frames")),
+        };
+    };
+    let first = log.first().map_or(0.0, |f| f.offset_m);
+    let per_frame: Vec<String> = o.per_frame_m.iter().map(|v| format!("{:+.1}", 100.0 * v)).collect();
+    Check {
+        name: "optical axis from depth",
+        passed: o.sigma_m <= cfg.max_sigma_m,
+        detail: format!(
+            "{kind}: {} of {} LiDAR points matched over {} frames; the last round moved the axis {:+.1} cm, 1σ {:.1} \
+             cm (need ≤ {:.1} cm; per frame {} cm; the pair's disparity offset {:+.2} px); the edges alone had it {:+.1} \
+             cm off",
+            o.matches,
+            o.tried,
+            frames.len(),
+            100.0 * o.offset_m,
+            100.0 * o.sigma_m,
+            100.0 * cfg.max_sigma_m,
+            per_frame.join(" "),
+            o.disparity_offset_px,
+            100.0 * first
+        ),
+    }
 }
 
 /// One start refined through the coarse-to-fine gates.

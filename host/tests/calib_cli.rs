@@ -310,6 +310,9 @@ fn a_real_spinning_lidar_frame_calibrates_its_rotation_from_the_cli() {
         &path("cam.yaml"),
         "--init",
         &path("init.yaml"),
+        // The guess is 5 cm off and says so: one frame leaves the translation open, kept from it.
+        "--init-sigma-m",
+        "0.03",
         "--out",
         &path("out.yaml"),
         "--json",
@@ -395,4 +398,46 @@ fn the_cli_keeps_the_old_calibration_when_it_cannot_decide_and_cross_validates_t
     assert_eq!(j["cameras"].as_array().map(Vec::len), Some(2));
     assert!(j["against_rig"]["rotation_deg"].as_f64().is_some_and(f64::is_finite));
     assert!(j["both_converged"].is_boolean());
+}
+
+/// `calib bench`: perturbed starts on the KITTI drive, each calibrated and counted against the dataset's
+/// calibration; every start's outcome in --out as a JSON line; a bad flag is refused before any work.
+#[test]
+fn the_bench_counts_written_wrong_and_refused_starts() {
+    let drive = humanoid_tests::shared_dir().join("data/kitti_raw_2011_09_26_drive_0009/2011_09_26");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("starts.jsonl");
+    let o = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .args(["calib", "bench", "--kitti"])
+        .arg(&drive)
+        .args(["--frames", "0..2", "--starts", "2", "--seed", "3", "--json", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    eprintln!("{j}");
+    assert_eq!(j["starts"], 2);
+    assert_eq!(j["stereo_depth"], true);
+    let (written, refused, errors) =
+        (j["written"].as_u64().unwrap(), j["refused"].as_u64().unwrap(), j["errors"].as_u64().unwrap());
+    assert_eq!(written + refused + errors, 2);
+    assert_eq!(j["written_wrong"], 0, "a wrong result written: {j}");
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(&out).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 2);
+    for l in &lines {
+        let e = &l["start_error"];
+        assert!(e["rotation_deg"].as_f64().unwrap() <= 5.0 && e["translation_m"].as_f64().unwrap() <= 0.2, "{l}");
+        assert!(
+            l["written"].is_boolean() && (l["written"] == true || !l["failed_checks"].as_array().unwrap().is_empty())
+        );
+    }
+    let bad = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+        .args(["calib", "bench", "--kitti"])
+        .arg(&drive)
+        .args(["--starts", "0"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--starts"));
 }

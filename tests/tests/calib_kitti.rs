@@ -105,6 +105,7 @@ fn frames(d: &KittiDrive, range: std::ops::RangeInclusive<usize>, camera: u8) ->
 
 #[test]
 fn five_frames_hold_the_rotation_and_refuse_a_translation_they_do_not_fix() {
+    // The edges alone (no stereo depth: the ablation of the test below).
     // Five scan/image pairs (frames 0–4, camera 2) from the dataset's calibration: the joint dense search keeps the
     // rotation within 0.2° of it. The translation is searched too, but along camera x the score has no peak once
     // the rotation is re-optimised (a shift across the view of far edges is a turn), so the result is not
@@ -115,7 +116,7 @@ fn five_frames_hold_the_rotation_and_refuse_a_translation_they_do_not_fix() {
     let f = frames(&d, 0..=4, 2);
     let reference = cam.reference_t_camera_lidar;
     let (r, feats, _) =
-        calib::solve::calibrate_frames(&f, &cam.intrinsics, &reference, &cfg, true, &|_, _| {}).unwrap();
+        calib::solve::calibrate_frames(&f, &cam.intrinsics, &reference, &cfg, true, None, &|_, _| {}).unwrap();
     let deg = r.t_camera_lidar.rotation.angle_to(&reference.rotation).to_degrees();
     let cm = 100.0 * (r.t_camera_lidar.translation.vector - reference.translation.vector).norm();
     eprintln!(
@@ -131,4 +132,68 @@ fn five_frames_hold_the_rotation_and_refuse_a_translation_they_do_not_fix() {
     for name in ["strict peak", "held-out halves", "sharp peak", "within the guess's uncertainty"] {
         assert!(r.checks.iter().any(|c| c.name == name && c.passed), "{name}: {:?}", r.checks);
     }
+}
+
+/// The translation along the optical axis from the rectified stereo pair (calib::depth): at the dataset's
+/// calibration the LiDAR's depths and the pair's disparities agree within their σ (the pair's own constant
+/// disparity offset, −0.75 px on this day's rectification, profiled out: read as an axis offset it would be 35
+/// cm); a guess moved 20 cm or 15 cm along the axis is measured as moved within 5 cm, for either camera (only the
+/// surfaces facing the camera say so: the road, parallel to the axis, cannot); and a calibration from a guess
+/// 15 cm off along the axis and 1.5° turned is never written wrong.
+#[test]
+fn the_stereo_pair_measures_the_optical_axis_the_edges_cannot() {
+    use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+    let d = drive();
+    let cfg = calib::CalibConfig::default();
+    for camera in [2u8, 3] {
+        let cam = d.camera(camera).unwrap();
+        let depth: Vec<_> = (0..=4).map(|i| d.depth_frame(i, camera).unwrap()).collect();
+        let proj = calib::solve::Projector::new(&cam.intrinsics);
+        let r = cam.reference_t_camera_lidar;
+        let at = |dz: f64| {
+            let t = Isometry3::from_parts((r.translation.vector + Vector3::z() * dz).into(), r.rotation);
+            calib::depth::optical_axis_offset(&depth, &proj, &t, &cfg.depth).unwrap()
+        };
+        let o = at(0.0);
+        eprintln!(
+            "camera {camera} at the reference: {:+.1} cm ± {:.1} cm, {} of {} matched, disparity offset {:+.2} px, per \
+             frame {:?}",
+            100.0 * o.offset_m,
+            100.0 * o.sigma_m,
+            o.matches,
+            o.tried,
+            o.disparity_offset_px,
+            o.per_frame_m
+        );
+        // At the reference: consistent with it, and honest about how little the street's camera-facing surfaces
+        // give (σ 3–4 cm over 5 frames, more than the check's 2 cm: the run then cannot decide the axis).
+        assert!(o.matches > 5000 && o.sigma_m < 0.06 && o.offset_m.abs() <= 3.0 * o.sigma_m, "{o:?}");
+        assert!((o.disparity_offset_px + 0.75).abs() < 0.2, "{} px", o.disparity_offset_px);
+        for dz in [-0.2, 0.15] {
+            let s = at(dz);
+            eprintln!(
+                "camera {camera} moved {dz}: {:+.3} ± {:.3} m, c {:+.2} px",
+                s.offset_m, s.sigma_m, s.disparity_offset_px
+            );
+            assert!((s.offset_m - o.offset_m - dz).abs() < 0.05, "moved {dz} m, measured {:+.3} m", s.offset_m);
+        }
+    }
+    let cam = d.camera(2).unwrap();
+    let r = cam.reference_t_camera_lidar;
+    let depth: Vec<_> = (0..=4).map(|i| d.depth_frame(i, 2).unwrap()).collect();
+    let turn = UnitQuaternion::from_scaled_axis(Vector3::new(0.6, -1.0, 0.4).normalize() * 1.5f64.to_radians());
+    let init = Isometry3::from_parts((r.translation.vector + Vector3::new(0.0, 0.0, 0.15)).into(), turn * r.rotation);
+    let f = frames(&d, 0..=4, 2);
+    let (res, _, _) =
+        calib::solve::calibrate_frames(&f, &cam.intrinsics, &init, &cfg, true, Some(&depth), &|_, _| {}).unwrap();
+    let dv = res.t_camera_lidar.translation.vector - r.translation.vector;
+    let deg = res.t_camera_lidar.rotation.angle_to(&r.rotation).to_degrees();
+    eprintln!(
+        "from 1.5°/15 cm along the axis: {deg:.3}°, off by {:.1?} cm (camera x y z), converged {}: {}",
+        (dv * 100.0).as_slice(),
+        res.converged,
+        res.failed_checks()
+    );
+    assert!(!res.depth.is_empty() && res.checks.iter().any(|c| c.name == "optical axis from depth"));
+    assert!(!res.converged || (deg <= 1.0 && dv.norm() <= 0.1), "written wrong: {deg:.3}° {:.3} m", dv.norm());
 }

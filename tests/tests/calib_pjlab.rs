@@ -157,7 +157,10 @@ fn median_motion(p: &Pair, turn_deg: f64, shift_m: f64) -> ([f64; 3], [f64; 3]) 
 /// — the 3 cm is NOT met.
 #[test]
 fn a_spinning_lidar_frame_calibrates_its_rotation_densely() {
-    let cfg = calib::CalibConfig::default();
+    // The trials' guesses are 5 cm off and say so: a stated 1σ of 3 cm, the most a translation the frame leaves
+    // open may carry and still be written (with the default 10 cm the run cannot decide, asserted at the end).
+    let mut cfg = calib::CalibConfig::default();
+    cfg.dense.init_sigma_m = 0.03;
     let p = pair(true, &cfg);
     let f = &p.features;
     let in_view = median_motion(&p, 0.3, 0.03);
@@ -212,6 +215,21 @@ fn a_spinning_lidar_frame_calibrates_its_rotation_densely() {
         converged += usize::from(r.converged);
     }
     assert!(converged >= 3, "{converged} of 4 trials converged");
+    // The same start with the default stated σ (10 cm): the translation is the guess's, up to 10 cm off, so the
+    // run cannot decide and says which check and why.
+    let (axis, shift) = trials()[0];
+    let r = calib::calibrate_with_features(
+        f,
+        &p.edges,
+        &p.cam,
+        &perturbed(&p.reference, axis, shift),
+        &calib::CalibConfig::default(),
+        &quiet,
+    )
+    .expect("calibrate");
+    assert!(!r.converged, "a translation kept from a 10 cm guess is not a calibration");
+    let failed = r.failed_checks();
+    assert!(failed.contains("translation observable") && failed.contains("--init-sigma-m"), "{failed}");
 }
 
 /// The manual pair (no ring field: rings from the elevations; its reference is the toolbox README's hand-tuned
@@ -222,7 +240,8 @@ fn a_spinning_lidar_frame_calibrates_its_rotation_densely() {
 /// tuned value.
 #[test]
 fn the_manual_pair_converges_to_the_scores_peak() {
-    let cfg = calib::CalibConfig::default();
+    let mut cfg = calib::CalibConfig::default();
+    cfg.dense.init_sigma_m = 0.03;
     let p = pair(false, &cfg);
     assert!((32..=128).contains(&p.features.rings) && !p.features.dense.is_empty(), "{} rings", p.features.rings);
     let quiet = |_: &str, _: f64| {};

@@ -24,6 +24,53 @@ enum CalibCommand {
     /// Both cameras of a KITTI drive's stereo pair calibrated to the LiDAR independently; their relative pose
     /// against the rig's known one.
     CrossValidate(CrossValidateArgs),
+    /// The basin test measured: calibrations of a KITTI drive from many perturbed starts, each result against the
+    /// dataset's calibration — how many were written wrong (> 1° or 10 cm), written right, refused, and why.
+    Bench(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// A KITTI raw drive (as `lidar-camera --kitti`).
+    #[arg(long)]
+    kitti: PathBuf,
+    /// Frames, `a..b` (inclusive) or one index.
+    #[arg(long, default_value = "0..4")]
+    frames: String,
+    /// The colour camera, 2 (left) or 3 (right).
+    #[arg(long, default_value_t = 2)]
+    camera: u8,
+    /// Perturbed starts.
+    #[arg(long, default_value_t = 200)]
+    starts: usize,
+    /// Each start: the dataset's calibration turned by up to this many degrees about a random axis ...
+    #[arg(long, default_value_t = 5.0)]
+    max_deg: f64,
+    /// ... and moved by up to this many metres in a random direction (both magnitudes uniform).
+    #[arg(long, default_value_t = 0.2)]
+    max_m: f64,
+    /// Seed of the starts.
+    #[arg(long, default_value_t = 42)]
+    seed: u64,
+    /// Without the second camera's stereo depth (the edges alone; the ablation).
+    #[arg(long)]
+    no_depth: bool,
+    /// The guess's stated 1σ, degrees and metres (default: calib.toml's dense.init_sigma_deg 3°, init_sigma_m
+    /// 0.1 m). A result beyond 3σ is refused; a translation axis the data leave open is kept from --init only
+    /// when --init-sigma-m is ≤ dense.max_translation_sigma_m (3 cm: a lever arm known from CAD).
+    #[arg(long)]
+    init_sigma_deg: Option<f64>,
+    #[arg(long)]
+    init_sigma_m: Option<f64>,
+    /// Calibration settings (default: the shipped calib.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Every start's outcome as JSON lines to this file (written through a temporary file).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// One JSON object on stdout instead of text.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -39,6 +86,17 @@ pub struct CrossValidateArgs {
     init_left: PathBuf,
     #[arg(long)]
     init_right: PathBuf,
+    /// Without stereo depth for the optical axis: with it, each camera's optical axis comes from the pair's
+    /// disparity and the rig's baseline, so the comparison with the rig is no longer independent along z.
+    #[arg(long)]
+    no_depth: bool,
+    /// The guess's stated 1σ, degrees and metres (default: calib.toml's dense.init_sigma_deg 3°, init_sigma_m
+    /// 0.1 m). A result beyond 3σ is refused; a translation axis the data leave open is kept from --init only
+    /// when --init-sigma-m is ≤ dense.max_translation_sigma_m (3 cm: a lever arm known from CAD).
+    #[arg(long)]
+    init_sigma_deg: Option<f64>,
+    #[arg(long)]
+    init_sigma_m: Option<f64>,
     /// Calibration settings (default: the shipped calib.toml).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -82,6 +140,13 @@ pub struct LidarCameraArgs {
     /// Initial guess: `T_camera_lidar: {translation: [x, y, z], rotation: [qx, qy, qz, qw]}`.
     #[arg(long)]
     init: PathBuf,
+    /// The guess's stated 1σ, degrees and metres (default: calib.toml's dense.init_sigma_deg 3°, init_sigma_m
+    /// 0.1 m). A result beyond 3σ is refused; a translation axis the data leave open is kept from --init only
+    /// when --init-sigma-m is ≤ dense.max_translation_sigma_m (3 cm: a lever arm known from CAD).
+    #[arg(long)]
+    init_sigma_deg: Option<f64>,
+    #[arg(long)]
+    init_sigma_m: Option<f64>,
     /// Where the calibrated extrinsic goes (same layout as --init); untouched on any error.
     #[arg(long)]
     out: PathBuf,
@@ -97,6 +162,10 @@ pub struct LidarCameraArgs {
     /// Ablation: geometric edges only.
     #[arg(long)]
     no_intensity: bool,
+    /// With --kitti: leave the other camera's stereo depth out (the optical axis from the edges alone, which
+    /// cannot fix it: see docs/calibration.md).
+    #[arg(long, requires = "kitti")]
+    no_depth: bool,
     /// Write the result even when the solver did not converge.
     #[arg(long)]
     force: bool,
@@ -113,6 +182,7 @@ pub fn run(args: &CalibArgs) -> Result<()> {
     match &args.command {
         CalibCommand::LidarCamera(a) => lidar_camera(a),
         CalibCommand::CrossValidate(a) => cross_validate(a),
+        CalibCommand::Bench(a) => bench(a),
     }
 }
 
@@ -132,20 +202,47 @@ fn parse_range(s: &str) -> Result<std::ops::RangeInclusive<usize>> {
     Ok(a..=b)
 }
 
-/// A KITTI drive's scan/image pairs for camera `camera`, with its model and the dataset's extrinsic.
-type KittiFrames = (Vec<(Cloud, Gray)>, Vec<msgs::Image>, msgs::CameraIntrinsics, nalgebra::Isometry3<f64>);
+/// A KITTI drive's scan/image pairs for camera `camera`, with its model, the dataset's extrinsic and (unless
+/// left out) the stereo depth of each frame.
+struct KittiFrames {
+    pairs: Vec<(Cloud, Gray)>,
+    images: Vec<msgs::Image>,
+    intrinsics: msgs::CameraIntrinsics,
+    reference: nalgebra::Isometry3<f64>,
+    depth: Option<Vec<calib::depth::DepthFrame>>,
+}
 
-fn kitti_frames(dir: &std::path::Path, frames: std::ops::RangeInclusive<usize>, camera: u8) -> Result<KittiFrames> {
+fn kitti_frames(
+    dir: &std::path::Path,
+    frames: std::ops::RangeInclusive<usize>,
+    camera: u8,
+    with_depth: bool,
+) -> Result<KittiFrames> {
     let drive = calib::kitti::KittiDrive::open(dir).context("--kitti")?;
     let cam = drive.camera(camera).context("--camera")?;
     let mut pairs = Vec::new();
     let mut images = Vec::new();
+    let mut depth = Vec::new();
     for i in frames {
         let (cloud, image) = drive.frame(i, camera).context("--frames")?;
         pairs.push((cloud, Gray::from_image(&image)?));
         images.push(image);
+        if with_depth {
+            depth.push(drive.depth_frame(i, camera).context("stereo depth (--no-depth leaves it out)")?);
+        }
     }
-    Ok((pairs, images, cam.intrinsics, cam.reference_t_camera_lidar))
+    Ok(KittiFrames {
+        pairs,
+        images,
+        intrinsics: cam.intrinsics,
+        reference: cam.reference_t_camera_lidar,
+        depth: with_depth.then_some(depth),
+    })
+}
+
+/// The depth evidence of a result for the JSON.
+fn depth_json(r: &calib::CalibResult) -> serde_json::Value {
+    serde_json::to_value(&r.depth).unwrap_or_default()
 }
 
 fn checks_json(r: &calib::CalibResult) -> serde_json::Value {
@@ -162,7 +259,7 @@ fn distance(a: &nalgebra::Isometry3<f64>, b: &nalgebra::Isometry3<f64>) -> (f64,
 }
 
 fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
-    let (cfg, source) = crate::configs::calib(a.config.as_deref())?;
+    let (cfg, source) = config_with_init_sigma(a.config.as_deref(), a.init_sigma_deg, a.init_sigma_m)?;
     cfg.validate(&source)?;
     let range = parse_range(&a.frames)?;
     // The scans and their features are the LiDAR's, the same for both cameras: read and extracted once.
@@ -183,9 +280,21 @@ fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
                 Ok(calib::detect_image_edges(&gray, &cfg.image)?)
             })
             .collect::<Result<Vec<_>>>()?;
-        let r =
-            calib::solve::calibrate_frames_with_features(&features, &edges, &cam.intrinsics, &init_t, &cfg, &|_, _| {})
-                .with_context(|| format!("camera {camera}"))?;
+        let depth = if a.no_depth {
+            None
+        } else {
+            Some(range.clone().map(|i| drive.depth_frame(i, camera)).collect::<Result<Vec<_>, _>>()?)
+        };
+        let r = calib::solve::calibrate_frames_with_features(
+            &features,
+            &edges,
+            &cam.intrinsics,
+            &init_t,
+            &cfg,
+            depth.as_deref(),
+            &|_, _| {},
+        )
+        .with_context(|| format!("camera {camera}"))?;
         out.push((camera, r, cam.reference_t_camera_lidar));
     }
     let (l, r) = (&out[0], &out[1]);
@@ -200,6 +309,7 @@ fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
             "camera": camera, "converged": res.converged, "checks": checks_json(res),
             "translation_sigma_m": res.translation_sigma_m, "translation_observable": res.translation_observable,
             "reference": {"rotation_error_deg": d, "translation_error_m": t}, "seconds": res.seconds,
+            "depth": depth_json(res),
         })
     };
     let v = rel.translation.vector;
@@ -208,6 +318,7 @@ fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
             "{}",
             serde_json::json!({
                 "frames": range.clone().count(),
+                "stereo_depth": !a.no_depth,
                 "both_converged": both,
                 "relative_pose": {"translation": [v.x, v.y, v.z], "baseline_m": v.norm()},
                 "rig_baseline_m": rig.translation.vector.norm(),
@@ -233,12 +344,41 @@ fn cross_validate(a: &CrossValidateArgs) -> Result<()> {
             100.0 * m,
             if both { "" } else { "; not both converged: the figure is not a validation" }
         );
+        if !a.no_depth {
+            println!(
+                "(each optical axis from the pair's stereo depth: the comparison along z is not independent of the \
+                 rig; --no-depth for the edges alone)"
+            );
+        }
     }
     Ok(())
 }
 
+/// calib.toml with the guess's stated σ from the flags, checked.
+fn config_with_init_sigma(
+    config: Option<&std::path::Path>,
+    deg: Option<f64>,
+    m: Option<f64>,
+) -> Result<(CalibConfig, std::path::PathBuf)> {
+    let (mut cfg, source) = crate::configs::calib(config)?;
+    for (flag, v) in [("--init-sigma-deg", deg), ("--init-sigma-m", m)] {
+        if let Some(v) = v
+            && !(v.is_finite() && v > 0.0)
+        {
+            bail!("{flag} {v}: must be a positive number");
+        }
+    }
+    if let Some(v) = deg {
+        cfg.dense.init_sigma_deg = v;
+    }
+    if let Some(v) = m {
+        cfg.dense.init_sigma_m = v;
+    }
+    Ok((cfg, source))
+}
+
 fn load_config(a: &LidarCameraArgs) -> Result<CalibConfig> {
-    let (mut cfg, source) = crate::configs::calib(a.config.as_deref())?;
+    let (mut cfg, source) = config_with_init_sigma(a.config.as_deref(), a.init_sigma_deg, a.init_sigma_m)?;
     if a.outdoor {
         cfg.geometric.voxel_m = 1.0;
     }
@@ -264,16 +404,18 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
     let init = io::read_extrinsic(&a.init).context("--init")?;
     let mut reference = None;
     let mut extra: Vec<(Cloud, Gray)> = Vec::new();
+    let mut depth = None;
     let (cloud, image, intrinsics) = if let Some(dir) = &a.kitti {
         let range = match &a.frames {
             Some(f) => parse_range(f)?,
             None => a.frame..=a.frame,
         };
-        let (mut pairs, images, intrinsics, r) = kitti_frames(dir, range, a.camera)?;
-        reference = Some(r);
-        let (cloud, _) = pairs.remove(0);
-        extra = pairs;
-        (cloud, images.into_iter().next().context("--frames: no frame")?, intrinsics)
+        let mut k = kitti_frames(dir, range, a.camera, !a.no_depth)?;
+        reference = Some(k.reference);
+        depth = k.depth;
+        let (cloud, _) = k.pairs.remove(0);
+        extra = k.pairs;
+        (cloud, k.images.into_iter().next().context("--frames: no frame")?, k.intrinsics)
     } else if let Some(bag) = &a.bag {
         let n = match &a.frames {
             Some(f) => f.parse::<usize>().with_context(|| format!("--frames {f:?}: with --bag, a count of frames"))?,
@@ -328,11 +470,18 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
                 intrinsics.height
             );
         }
-        if !extra.is_empty() {
+        if !extra.is_empty() || depth.is_some() {
             let mut frames = vec![(cloud.clone(), gray.clone())];
             frames.append(&mut extra);
-            let (r, mut f, mut e) =
-                calib::solve::calibrate_frames(&frames, &intrinsics, &init, &cfg, with_intensity, &progress)?;
+            let (r, mut f, mut e) = calib::solve::calibrate_frames(
+                &frames,
+                &intrinsics,
+                &init,
+                &cfg,
+                with_intensity,
+                depth.as_deref(),
+                &progress,
+            )?;
             return Ok((r, f.swap_remove(0), e.swap_remove(0)));
         }
         progress("image edges", 0.0);
@@ -420,8 +569,10 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
             "checks": checks_json(&r),
             "translation_sigma_m": r.translation_sigma_m,
             "translation_observable": r.translation_observable,
+            "translation_fall": r.translation_fall,
             "intensity_unit": features.intensity_unit.map(|u| u.name()),
             "rings": features.rings,
+            "depth": depth_json(&r),
             "reference": off_reference.map(|(deg, m)| serde_json::json!({"rotation_error_deg": deg, "translation_error_m": m})),
         });
         println!("{j}");
@@ -455,8 +606,177 @@ fn lidar_camera(a: &LidarCameraArgs) -> Result<()> {
             r.seconds,
             a.out.display()
         );
+        if let Some(o) = r.depth.last() {
+            println!(
+                "optical axis from stereo depth: {} of {} points matched, offset at the result {:+.1} cm ± {:.1} cm",
+                o.matches,
+                o.tried,
+                100.0 * o.offset_m,
+                100.0 * o.sigma_m
+            );
+        }
         if let Some((deg, m)) = off_reference {
             println!("from the dataset's calibration: {deg:.3}° and {m:.4} m");
+        }
+    }
+    Ok(())
+}
+
+/// A start `max_deg`/`max_m` at most from `t`: a uniform angle about a uniform axis, a uniform distance in a
+/// uniform direction.
+fn perturbed_start(
+    t: &nalgebra::Isometry3<f64>,
+    max_deg: f64,
+    max_m: f64,
+    rng: &mut impl rand::Rng,
+) -> nalgebra::Isometry3<f64> {
+    let mut dir = || loop {
+        let v = nalgebra::Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        let n: f64 = v.norm();
+        if n > 0.1 && n <= 1.0 {
+            break v / n;
+        }
+    };
+    let (axis, shift) = (dir(), dir());
+    let angle = rng.random_range(0.0..=max_deg).to_radians();
+    let dist = rng.random_range(0.0..=max_m);
+    let r = nalgebra::UnitQuaternion::from_scaled_axis(axis * angle);
+    nalgebra::Isometry3::from_parts((t.translation.vector + shift * dist).into(), r * t.rotation)
+}
+
+fn bench(a: &BenchArgs) -> Result<()> {
+    use rand::SeedableRng;
+    let (cfg, source) = config_with_init_sigma(a.config.as_deref(), a.init_sigma_deg, a.init_sigma_m)?;
+    cfg.validate(&source)?;
+    if a.starts == 0 || !(a.max_deg.is_finite() && a.max_deg >= 0.0) || !(a.max_m.is_finite() && a.max_m >= 0.0) {
+        bail!("--starts must be ≥ 1 and --max-deg, --max-m finite and ≥ 0");
+    }
+    if let Some(p) = &a.out {
+        crate::plot::check_writable(p).context("--out")?;
+    }
+    let range = parse_range(&a.frames)?;
+    let k = kitti_frames(&a.kitti, range.clone(), a.camera, !a.no_depth)?;
+    let features =
+        k.pairs.iter().map(|(c, _)| calib::extract_features(c, &cfg, true)).collect::<Result<Vec<_>, _>>()?;
+    let edges = k.pairs.iter().map(|(_, g)| calib::detect_image_edges(g, &cfg.image)).collect::<Result<Vec<_>, _>>()?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
+    let bar = if !a.json && std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        ProgressBar::new(a.starts as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t0 = std::time::Instant::now();
+    let mut lines = String::new();
+    let (mut written, mut wrong, mut within, mut errors) = (0usize, 0usize, 0usize, 0usize);
+    let mut refused_by: std::collections::BTreeMap<&'static str, usize> = Default::default();
+    let mut written_err: Vec<(f64, f64)> = Vec::new();
+    let mut worst_written: Option<serde_json::Value> = None;
+    for i in 0..a.starts {
+        let init = perturbed_start(&k.reference, a.max_deg, a.max_m, &mut rng);
+        let (d0, m0) = distance(&init, &k.reference);
+        let res = calib::solve::calibrate_frames_with_features(
+            &features,
+            &edges,
+            &k.intrinsics,
+            &init,
+            &cfg,
+            k.depth.as_deref(),
+            &|_, _| {},
+        );
+        let line = match &res {
+            Ok(r) => {
+                let (d, m) = distance(&r.t_camera_lidar, &k.reference);
+                let failed: Vec<&str> = r.checks.iter().filter(|c| !c.passed).map(|c| c.name).collect();
+                if r.converged {
+                    written += 1;
+                    written_err.push((d, m));
+                    if d > 1.0 || m > 0.1 {
+                        wrong += 1;
+                    }
+                    if d <= 0.2 && m <= 0.02 {
+                        within += 1;
+                    }
+                } else {
+                    for f in &failed {
+                        *refused_by.entry(f).or_default() += 1;
+                    }
+                }
+                // Per camera axis (x right, y down, z forward): which axis a wrong answer is wrong along.
+                let dv = r.t_camera_lidar.translation.vector - k.reference.translation.vector;
+                let v = serde_json::json!({
+                    "start": i, "start_error": {"rotation_deg": d0, "translation_m": m0},
+                    "written": r.converged,
+                    "error": {"rotation_deg": d, "translation_m": m, "translation_camera_m": [dv.x, dv.y, dv.z]},
+                    "translation_sigma_m": r.translation_sigma_m, "translation_observable": r.translation_observable,
+                    "translation_fall": r.translation_fall,
+                    "failed_checks": failed, "seconds": r.seconds,
+                });
+                if r.converged
+                    && worst_written.as_ref().is_none_or(|w| w["error"]["translation_m"].as_f64().unwrap_or(0.0) < m)
+                {
+                    worst_written = Some(v.clone());
+                }
+                v
+            }
+            Err(e) => {
+                errors += 1;
+                serde_json::json!({"start": i, "start_error": {"rotation_deg": d0, "translation_m": m0}, "written": false, "error_message": e.to_string()})
+            }
+        };
+        lines.push_str(&line.to_string());
+        lines.push('\n');
+        bar.set_message(format!("written {written} (wrong {wrong}), refused {}", i + 1 - written));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if let Some(p) = &a.out {
+        io::write_atomic(p, lines.as_bytes()).context("--out")?;
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
+    };
+    let seconds = t0.elapsed().as_secs_f64();
+    let summary = serde_json::json!({
+        "drive": a.kitti, "frames": range.clone().count(), "camera": a.camera, "stereo_depth": !a.no_depth,
+        "starts": a.starts, "max_deg": a.max_deg, "max_m": a.max_m, "seed": a.seed,
+        "written": written, "written_wrong": wrong, "written_within_0_2deg_2cm": within,
+        "refused": a.starts - written - errors, "errors": errors,
+        "refused_by_check": refused_by,
+        "written_median_error": {
+            "rotation_deg": median(written_err.iter().map(|e| e.0).collect()),
+            "translation_m": median(written_err.iter().map(|e| e.1).collect()),
+        },
+        "worst_written": worst_written,
+        "floor_zero_wrong": wrong == 0,
+        "seconds": seconds, "seconds_per_start": seconds / a.starts as f64,
+    });
+    if a.json {
+        println!("{summary}");
+    } else {
+        println!(
+            "{} starts (≤ {}°, ≤ {} m from the dataset's calibration), frames {}..={}, camera {}{}: written {written} \
+             ({wrong} wrong by > 1° or 10 cm, {within} within 0.2°/2 cm), refused {}, errors {errors}; {:.1} s a start",
+            a.starts,
+            a.max_deg,
+            a.max_m,
+            range.start(),
+            range.end(),
+            a.camera,
+            if a.no_depth { ", no stereo depth" } else { ", stereo depth" },
+            a.starts - written - errors,
+            seconds / a.starts as f64
+        );
+        for (c, n) in &refused_by {
+            println!("  refused by {c}: {n}");
         }
     }
     Ok(())
