@@ -159,3 +159,79 @@ fn map_places_images_by_the_odometry() {
     // A sanity floor at this size (the 28 dB at 320×240 is tests/tests/gs_map.rs's business).
     assert!(j["psnr_db"].as_f64().is_some_and(|p| p > 12.0), "{j}");
 }
+
+/// A 1 s recording at 160×120 with the depth camera on (`/camera/depth`, registered to the colour image) and the
+/// truth as a TUM prior: the map from the camera's depth alone (the robot with its LiDAR off), from both fused, and a
+/// clear refusal of `--depth camera` where the recording has no depth.
+#[test]
+fn map_takes_depth_from_the_camera_alone_or_fused_with_the_lidar() {
+    let root = humanoid_tests::workspace_root();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let world = World::load(&root.join("config/worlds/lab.toml")).expect("world");
+    let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot");
+    let mut cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors");
+    cfg.camera.width = 160;
+    cfg.camera.height = 120;
+    cfg.camera.fx /= 4.0;
+    cfg.camera.fy /= 4.0;
+    cfg.camera.cx = (cfg.camera.cx + 0.5) / 4.0 - 0.5;
+    cfg.camera.cy = (cfg.camera.cy + 0.5) / 4.0 - 0.5;
+    cfg.camera.rate_hz = 10.0;
+    cfg.motion.still_s = 0.3;
+    let motion = ScriptedMotion::new(&cfg.motion, &world, &model, 3).expect("motion");
+    let record_to = |name: &str, depth: bool| {
+        let opts =
+            RecordOptions { duration_s: 1.0, seed: 3, depth, world_label: "lab".into(), motion_label: "s".into() };
+        let bag = dir.path().join(name);
+        let file = std::io::BufWriter::new(std::fs::File::create(&bag).expect("create"));
+        record(&world, &cfg, &model, &motion, &opts, file, &mut |_| {}).expect("records");
+        bag
+    };
+    let bag = record_to("depth.mcap", true);
+    let mut tum = String::new();
+    let rec = Recording::open(&bag).expect("opens");
+    assert!(rec.count(topics::CAMERA_DEPTH.name) > 0, "the recording has depth");
+    for m in rec.messages_on(&[topics::GROUND_TRUTH.name]).expect("reads") {
+        let o: nav_msgs::Odometry = m.decode().expect("odometry");
+        let p = pose_from_ros(&o.pose.pose);
+        let (t, q) = (p.translation.vector, p.rotation.coords);
+        let s = stamp_of(&o.header).as_secs_f64();
+        tum.push_str(&format!("{s:.9} {} {} {} {} {} {} {}\n", t.x, t.y, t.z, q.x, q.y, q.z, q.w));
+    }
+    let poses = dir.path().join("truth.tum");
+    std::fs::write(&poses, tum).expect("tum");
+    let map = |bag: &std::path::Path, depth: &str, out: &str| {
+        let res = Command::new(env!("CARGO_BIN_EXE_humanoid"))
+            .current_dir(&root)
+            .args(["slam", "map", "--json", "--holdout-every", "4", "--max-frames", "8", "--depth", depth, "--bag"])
+            .arg(bag)
+            .arg("--out-dir")
+            .arg(dir.path().join(out))
+            .arg("--poses")
+            .arg(&poses)
+            .output()
+            .expect("runs");
+        if res.status.success() {
+            Ok(serde_json::from_slice::<serde_json::Value>(&res.stdout).expect("one JSON object"))
+        } else {
+            Err(String::from_utf8_lossy(&res.stderr).into_owned())
+        }
+    };
+    let cam = map(&bag, "camera", "cam").expect("maps from the camera's depth");
+    println!("{cam}");
+    assert_eq!(cam["depth_source"], "depth camera");
+    assert!(cam["psnr_db"].as_f64().is_some_and(|p| p > 15.0), "{cam}");
+    let fused = map(&bag, "auto", "fused").expect("maps from both");
+    println!("{fused}");
+    assert_eq!(fused["depth_source"], "LiDAR + depth camera (fused by noise model)");
+    let px = &fused["depth_pixels"];
+    let n = |k: &str| px[k].as_u64().unwrap_or(0);
+    // The camera sees what the LiDAR's cone misses, and both agree where both see (near the robot the camera's
+    // σ of a few mm outweighs the LiDAR's 2 cm).
+    assert!(n("camera_only") > 0 && n("fused") > 0, "{px}");
+    assert!(n("conflicting") < n("fused") / 5, "{px}");
+    assert!(fused["psnr_db"].as_f64().is_some_and(|p| p > 15.0), "{fused}");
+    let plain = record_to("plain.mcap", false);
+    let e = map(&plain, "camera", "none").expect_err("no depth in the recording");
+    assert!(e.contains("--depth camera") && e.contains("/camera/depth"), "{e}");
+}

@@ -46,7 +46,7 @@ fn synth(cam: &PinholeCamera, t_world_camera: &Isometry3<f64>, seed: u64) -> Fra
             }
         }
     }
-    Frame { stamp_ns: seed as i64, rgb, depth, camera: *cam }
+    Frame { stamp_ns: seed as i64, rgb, depth, camera: *cam, fill_depth_holes: true }
 }
 
 /// Camera looking along world +x (optical z = world x, optical x = −world y, optical y = −world z).

@@ -59,7 +59,7 @@ fn main() {
         );
         let rgb: Vec<f32> = (0..3 * w * h).map(|_| r.f32()).collect();
         let depth: Vec<f32> = (0..w * h).map(|_| r.f32()).collect();
-        samples.push((Frame { stamp_ns, rgb, depth, camera }, truth));
+        samples.push((Frame { stamp_ns, rgb, depth, camera, fill_depth_holes: true }, truth));
     }
     let opts = PipelineOptions { holdout_every: holdout, ..Default::default() };
     let mut slam = GsSlam::new(cfg, opts, Renderer::new(camera));

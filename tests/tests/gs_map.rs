@@ -155,7 +155,10 @@ fn load(path: &Path) -> Sequence {
             .collect();
         let depth = project_depth(&pts, &t_wc.inverse(), &camera, 2);
         let rgb = rectify_rgb(img, &k, &camera).expect("rectifies");
-        samples.push(Sample { frame: Frame { stamp_ns: img.stamp.nanos(), rgb, depth, camera }, truth: t_wc });
+        samples.push(Sample {
+            frame: Frame { stamp_ns: img.stamp.nanos(), rgb, depth, camera, fill_depth_holes: true },
+            truth: t_wc,
+        });
     }
     Sequence { camera, samples }
 }
@@ -318,7 +321,7 @@ fn table5_ablations_run() {
     let short = |c: GsConfig| GsConfig { map: slam::gs::MapConfig { final_iterations: 20, ..c.map.clone() }, ..c };
     let no_odo = run(
         short(GsConfig::default()),
-        PipelineOptions { holdout_every: 4, use_prior: false, no_prior_iterations: 30 },
+        PipelineOptions { holdout_every: 4, use_prior: false, no_prior_iterations: 30, ..Default::default() },
         NOISE,
         5,
     );

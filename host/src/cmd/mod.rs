@@ -9,6 +9,7 @@ pub mod servo;
 pub mod sim;
 pub mod slam;
 pub mod slam_map;
+pub mod slam_map_rgbd;
 pub mod slam_odom;
 pub mod walk;
 pub mod walk_sweep;

@@ -237,8 +237,10 @@ impl GsPlacer {
                 return;
             }
         };
-        let job =
-            Job { frame: Frame { stamp_ns: shot.image.stamp.nanos(), rgb, depth, camera }, prior_t_odom_camera: t_oc };
+        let job = Job {
+            frame: Frame { stamp_ns: shot.image.stamp.nanos(), rgb, depth, camera, fill_depth_holes: true },
+            prior_t_odom_camera: t_oc,
+        };
         if self.blocking {
             let _ = self.tx.send(job);
         } else if let Err(TrySendError::Full(_)) = self.tx.try_send(job) {

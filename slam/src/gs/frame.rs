@@ -73,6 +73,10 @@ pub struct Frame {
     /// `D_real`: metres along the optical axis, NaN where no LiDAR point falls.
     pub depth: Vec<f32>,
     pub camera: PinholeCamera,
+    /// What a hole in `depth` means. `true`: no LiDAR point fell there (the local map is sparser than the pixels and
+    /// its cone narrower than the image), so densification takes a depth from the neighbours. `false`: a depth camera
+    /// looked and measured nothing valid there, and an invalid depth never becomes a Gaussian.
+    pub fill_depth_holes: bool,
 }
 
 impl Frame {
@@ -114,7 +118,7 @@ impl Frame {
                 }
             }
         });
-        Frame { stamp_ns: self.stamp_ns, rgb, depth, camera }
+        Frame { stamp_ns: self.stamp_ns, rgb, depth, camera, fill_depth_holes: self.fill_depth_holes }
     }
 
     /// The RGB image as 8-bit.
@@ -303,7 +307,7 @@ mod tests {
         depth[0] = 2.0; // block (0, 0): one depth of four
         depth[2] = 1.0; // block (1, 0): two
         depth[8] = 3.0;
-        let half = Frame { stamp_ns: 7, rgb, depth, camera: cam }.halved();
+        let half = Frame { stamp_ns: 7, rgb, depth, camera: cam, fill_depth_holes: true }.halved();
         assert_eq!((half.camera.width, half.camera.height, half.stamp_ns), (2, 2, 7));
         // Pixel (0, 0) of the half frame: pixels (0, 0), (1, 0), (0, 1), (1, 1) = 0, 1, 5, 6.
         assert_eq!(&half.rgb[..3], &[9.0, 10.0, 11.0]);

@@ -19,7 +19,7 @@ use nalgebra::{Isometry3, Point3};
 
 use super::frame::{Frame, fill_all, fill_holes};
 use super::loss::{SsimScratch, SsimTarget, gradient_loss, l1_loss, ssim_loss_to};
-use super::model::{Adam, GaussianGrads, Gaussians, sigmoid};
+use super::model::{GaussianGrads, Gaussians, MapOptimiser, sigmoid};
 use super::render::{RenderLevel, RenderOutput, Renderer};
 use super::{GsConfig, MapConfig};
 
@@ -54,6 +54,8 @@ pub struct Mapper {
     pub gaussians: Gaussians,
     pub keyframes: Vec<Keyframe>,
     pub renderer: Renderer,
+    /// The optimiser's moments, one a Gaussian parameter, kept across updates (`map.keep_optimiser_state`).
+    opt: MapOptimiser,
     mapped: usize,
 }
 
@@ -117,6 +119,7 @@ fn level_frame<'a>(frame: &'a Frame, halvings: usize, cfg: &GsConfig) -> (Cow<'a
 /// full-resolution loss of the current frame and how many steps ran below full resolution.
 fn optimise<'a>(
     gaussians: &mut Gaussians,
+    opt: &mut MapOptimiser,
     renderer: &'a Renderer,
     views: &[(&'a Frame, Isometry3<f64>, bool)],
     schedule: &[usize],
@@ -135,8 +138,10 @@ fn optimise<'a>(
         _ => usize::from(step < n_coarse),
     };
     let mut levels: Vec<Option<MapLevel>> = Vec::new();
-    let n = gaussians.len();
-    let (mut a_mean, mut a_rad, mut a_op, mut a_col) = (Adam::new(3 * n), Adam::new(n), Adam::new(n), Adam::new(3 * n));
+    if !mc.keep_optimiser_state {
+        *opt = MapOptimiser::default();
+    }
+    opt.resize(gaussians.len());
     let (mut loss_first, mut loss_last) = (f64::NAN, f64::NAN);
     let mut ssim_scratch = SsimScratch::default();
     let mut gr = GaussianGrads::default();
@@ -173,10 +178,10 @@ fn optimise<'a>(
             }
         }
         let g = &mut *gaussians;
-        a_mean.step(g.means.as_flattened_mut(), gr.means.as_flattened(), mc.lr_means);
-        a_rad.step(&mut g.log_radius, &gr.log_radius, mc.lr_log_radius);
-        a_op.step(&mut g.opacity_logit, &gr.opacity_logit, mc.lr_opacity);
-        a_col.step(g.colors.as_flattened_mut(), gr.colors.as_flattened(), mc.lr_colors);
+        opt.means.step(g.means.as_flattened_mut(), gr.means.as_flattened(), mc.lr_means);
+        opt.log_radius.step(&mut g.log_radius, &gr.log_radius, mc.lr_log_radius);
+        opt.opacity_logit.step(&mut g.opacity_logit, &gr.opacity_logit, mc.lr_opacity);
+        opt.colors.step(g.colors.as_flattened_mut(), gr.colors.as_flattened(), mc.lr_colors);
     }
     (loss_first, loss_last, n_coarse_run)
 }
@@ -192,16 +197,23 @@ impl Mapper {
         let views: Vec<(&Frame, Isometry3<f64>, bool)> =
             self.keyframes.iter().map(|k| (&k.frame, k.t_camera_world, false)).collect();
         let schedule: Vec<usize> = (0..iterations).map(|it| it % views.len()).collect();
-        optimise(&mut self.gaussians, &self.renderer, &views, &schedule, 0, cfg);
+        optimise(&mut self.gaussians, &mut self.opt, &self.renderer, &views, &schedule, 0, cfg);
         let tau = cfg.map.tau_opacity;
         let g = &self.gaussians;
         let keep: Vec<bool> = (0..g.len()).map(|i| sigmoid(g.opacity_logit[i]) >= tau).collect();
         self.gaussians.retain(|i| keep[i]);
+        self.opt.retain(&keep);
         t0.elapsed().as_secs_f64() * 1e3
     }
 
     pub fn new(renderer: Renderer) -> Mapper {
-        Mapper { gaussians: Gaussians::default(), keyframes: Vec::new(), renderer, mapped: 0 }
+        Mapper {
+            gaussians: Gaussians::default(),
+            keyframes: Vec::new(),
+            renderer,
+            opt: MapOptimiser::default(),
+            mapped: 0,
+        }
     }
 
     /// The share of `frame`'s depth pixels (sampled) that, seen from `kf`, fall inside its image.
@@ -266,7 +278,11 @@ impl Mapper {
             let mid = errs.len() / 2;
             *errs.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1
         };
-        let filled = fill_all(&fill_holes(&frame.depth, w, h, 3), w, h);
+        let filled: Cow<[f32]> = if frame.fill_depth_holes {
+            Cow::Owned(fill_all(&fill_holes(&frame.depth, w, h, 3), w, h))
+        } else {
+            Cow::Borrowed(&frame.depth)
+        };
         let t_wc: Isometry3<f32> = t_camera_world.inverse().cast();
         let stride = mc.stride_for(w);
         let f = cam.focal();
@@ -309,6 +325,7 @@ impl Mapper {
                     && g.log_radius[i].exp() <= mc.max_radius_fraction * dist.max(0.5)
             })
             .collect();
+        self.opt.retain(&keep);
         self.gaussians.retain(|i| keep[i])
     }
 
@@ -331,7 +348,7 @@ impl Mapper {
             .collect();
         let n_coarse = cfg.coarse_steps(frame.camera.width, mc.coarse_iterations, schedule.len());
         let (loss_first, loss_last, coarse_steps) =
-            optimise(&mut self.gaussians, &self.renderer, &views, &schedule, n_coarse, cfg);
+            optimise(&mut self.gaussians, &mut self.opt, &self.renderer, &views, &schedule, n_coarse, cfg);
         let ms_optimise = t1.elapsed().as_secs_f64() * 1e3;
         let pruned = self.prune(&t_cw, mc);
         self.mapped += 1;
@@ -367,7 +384,7 @@ mod tests {
             [c, 0.5, 1.0 - c]
         });
         let depth = (0..n).map(|i| if i % 2 == 0 { 2.0 } else { f32::NAN }).collect();
-        Frame { stamp_ns: 0, rgb: rgb.collect(), depth, camera: cam }
+        Frame { stamp_ns: 0, rgb: rgb.collect(), depth, camera: cam, fill_depth_holes: true }
     }
 
     fn mapper_with_a_gaussian_out_of_view(cfg: &GsConfig) -> (Mapper, Frame, usize) {
@@ -430,5 +447,24 @@ mod tests {
                 out.color.iter().zip(&frame.rgb).map(|(a, b)| (a - b).abs()).sum::<f32>() / frame.rgb.len() as f32;
             assert!(err < 0.1, "coarse {coarse}: mean colour error {err}");
         }
+    }
+
+    #[test]
+    fn a_depth_cameras_invalid_pixels_never_become_gaussians() {
+        let cam = PinholeCamera { width: 48, height: 32, fx: 40.0, fy: 40.0, cx: 23.5, cy: 15.5 };
+        // The right half measured nothing (a window, a black surface, beyond range).
+        let mut frame = wall(cam);
+        frame.depth = (0..cam.pixels()).map(|i| if i % 48 < 24 { 2.0 } else { f32::NAN }).collect();
+        let mc = MapConfig { densify_stride: 1, ..MapConfig::default() };
+        let right_half = |m: &Mapper| m.gaussians.means.iter().filter(|p| p[0] > 0.0).count();
+        let mut camera_depth = Mapper::new(Renderer::new(cam));
+        let added =
+            camera_depth.densify(&Frame { fill_depth_holes: false, ..frame.clone() }, &Isometry3::identity(), &mc);
+        assert_eq!(added, 24 * 32, "one per valid pixel");
+        assert_eq!(right_half(&camera_depth), 0, "a Gaussian where the depth camera measured nothing");
+        // A LiDAR's holes are unobserved, not invalid: they are filled from the neighbours.
+        let mut lidar_depth = Mapper::new(Renderer::new(cam));
+        assert_eq!(lidar_depth.densify(&frame, &Isometry3::identity(), &mc), 48 * 32);
+        assert!(right_half(&lidar_depth) > 0);
     }
 }

@@ -6,6 +6,7 @@
 //!   128×16 tiles with early termination, and the backward pass to every Gaussian parameter and the camera pose.
 //! - [`loss`]: the image-gradient losses (Eq. 16–17), L1 terms and the differentiable SSIM (Eq. 22).
 //! - [`frame`]: camera frames as the map sees them (rectified RGB, dense depth `D_real` projected from LiDAR points).
+//! - [`rgbd`]: `D_real` from an RGB-D camera's depth image (registered or not), fused with the LiDAR's by noise model.
 //! - [`track`]: pose refinement from the odometry prior (Eq. 18, Adam on se(3)).
 //! - [`map`]: the map update (Eq. 19–25): keyframes, densification (r = D/f), pruning, adaptive weight σ(x).
 //! - [`pipeline`]: one frame through tracking and mapping (or held out and rendered), the Table 5 ablations.
@@ -22,6 +23,7 @@ pub mod model;
 pub mod pipeline;
 pub mod ply;
 pub mod render;
+pub mod rgbd;
 pub mod track;
 
 use std::path::{Path, PathBuf};
@@ -33,6 +35,7 @@ pub use map::{Keyframe, MapStats, Mapper};
 pub use model::Gaussians;
 pub use pipeline::{FrameReport, GsSlam, HeldoutEval, PipelineOptions};
 pub use render::{PoseGrad, RenderOutput, Renderer};
+pub use rgbd::{DepthNoise, DepthSensor, FusionStats, depth_into_colour, fuse_depth, rectify_depth};
 pub use track::{TrackResult, track};
 
 /// Errors of the Gaussian map, naming the input and the value at fault.
@@ -124,6 +127,10 @@ pub struct MapConfig {
     pub final_iterations: usize,
     /// Gaussians larger than this fraction of their distance to the camera are pruned (floaters).
     pub max_radius_fraction: f32,
+    /// Keep the optimiser's moments across map updates (one optimiser over the map, as 3DGS and MonoGS), stepping
+    /// only the Gaussians a view renders; false: fresh moments each update (SplaTAM's way), whose full-size first
+    /// steps walk every faintly touched Gaussian ([`model::SparseAdam`]).
+    pub keep_optimiser_state: bool,
 }
 
 impl Default for MapConfig {
@@ -148,6 +155,7 @@ impl Default for MapConfig {
             keyframe_every: 2,
             final_iterations: 60,
             max_radius_fraction: 0.1,
+            keep_optimiser_state: false,
         }
     }
 }
@@ -175,6 +183,10 @@ pub struct GsConfig {
     pub depth_radius_m: f64,
     /// Each projected LiDAR point fills a square of this many pixels a side (the local map is sparser than pixels).
     pub depth_splat_px: usize,
+    /// A depth camera's depths outside [min, max] are invalid (the D435i measures from 0.28 m; a Kinect v1 from
+    /// about 0.5 m, and both are too noisy to map from beyond a few metres: σ grows with z²).
+    pub camera_depth_min_m: f32,
+    pub camera_depth_max_m: f32,
     /// The half-resolution steps (`track.coarse_iterations`, `map.coarse_iterations`) run only where the half
     /// resolution image is at least this wide: at 640×480 the coarse level has the pixels a 320×240 frame has, which
     /// map well; at 320×240 a 160×120 level measured 1.6 dB worse held-out PSNR (lab test).
@@ -191,6 +203,8 @@ impl Default for GsConfig {
             adaptive_weight: true,
             depth_radius_m: 12.0,
             depth_splat_px: 2,
+            camera_depth_min_m: 0.2,
+            camera_depth_max_m: 8.0,
             coarse_min_width: 320,
             track: TrackConfig::default(),
             map: MapConfig::default(),
@@ -263,6 +277,10 @@ impl GsConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(bad(k, v.to_string(), "must be finite and ≥ 0"));
             }
+        }
+        let (lo, hi) = (self.camera_depth_min_m, self.camera_depth_max_m);
+        if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi > lo) {
+            return Err(bad("camera_depth_max_m", format!("{hi} (min {lo})"), "must be finite, with 0 ≤ min < max"));
         }
         if self.map.densify_stride > 16 {
             return Err(bad("map.densify_stride", self.map.densify_stride.to_string(), "must be in 0..=16 (0: auto)"));

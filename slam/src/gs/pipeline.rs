@@ -24,11 +24,15 @@ pub struct PipelineOptions {
     pub use_prior: bool,
     /// Tracking iterations without the prior (the paper: 60).
     pub no_prior_iterations: usize,
+    /// Every n-th mapped frame (the first, the n+1-th, ...) is kept to be rendered from the final map at its
+    /// tracked pose: the training-view figures SplaTAM and MonoGS publish (views the map was fitted to, so not a
+    /// test of novel views; kept apart from the held-out ones). 0 = none.
+    pub train_eval_every: usize,
 }
 
 impl Default for PipelineOptions {
     fn default() -> Self {
-        PipelineOptions { holdout_every: 8, use_prior: true, no_prior_iterations: 60 }
+        PipelineOptions { holdout_every: 8, use_prior: true, no_prior_iterations: 60, train_eval_every: 0 }
     }
 }
 
@@ -56,11 +60,24 @@ pub struct GsSlam {
     poses: Vec<Isometry3<f64>>,
     /// Held-out frames and their tracked poses, rendered at the end.
     heldout: Vec<(Frame, Isometry3<f64>)>,
+    /// Training views kept for the final evaluation: stamp, rgb8 (a quarter of the memory of the f32 frame, and
+    /// 8-bit is what the image was), tracked pose.
+    train_views: Vec<(i64, Vec<u8>, Isometry3<f64>)>,
+    mapped: usize,
 }
 
 impl GsSlam {
     pub fn new(cfg: GsConfig, opts: PipelineOptions, renderer: Renderer) -> GsSlam {
-        GsSlam { cfg, opts, mapper: Mapper::new(renderer), frames: 0, poses: Vec::new(), heldout: Vec::new() }
+        GsSlam {
+            cfg,
+            opts,
+            mapper: Mapper::new(renderer),
+            frames: 0,
+            poses: Vec::new(),
+            heldout: Vec::new(),
+            train_views: Vec::new(),
+            mapped: 0,
+        }
     }
 
     pub fn frames(&self) -> usize {
@@ -111,6 +128,11 @@ impl GsSlam {
             let t1 = Instant::now();
             report.map = Some(self.mapper.update(frame, &pose, &self.cfg));
             report.ms_mapping = t1.elapsed().as_secs_f64() * 1e3;
+            let n = self.opts.train_eval_every;
+            if n > 0 && self.mapped.is_multiple_of(n) {
+                self.train_views.push((frame.stamp_ns, Frame::rgb8(&frame.rgb), pose));
+            }
+            self.mapped += 1;
         }
         report
     }
@@ -125,22 +147,35 @@ impl GsSlam {
     /// Renders every held-out frame from the final map at its tracked pose and scores it against the frame (the
     /// usual protocol: the map has then also seen the frames after it, as it has the ones before).
     pub fn evaluate_heldout(&self) -> Vec<HeldoutEval> {
-        self.heldout
+        self.heldout.iter().map(|(frame, pose)| self.score(frame.stamp_ns, frame.rgb.clone(), pose)).collect()
+    }
+
+    /// Renders the kept training views ([`PipelineOptions::train_eval_every`]) from the final map at their tracked
+    /// poses and scores them: SplaTAM's and MonoGS's published protocol, not a test of unseen views.
+    pub fn evaluate_training_views(&self) -> Vec<HeldoutEval> {
+        self.train_views
             .iter()
-            .map(|(frame, pose)| {
-                let out = self.mapper.renderer.render(&self.mapper.gaussians, &pose.inverse());
-                let (w, h) = (frame.camera.width, frame.camera.height);
-                let render: Vec<f32> = out.color.iter().map(|v| v.clamp(0.0, 1.0)).collect();
-                HeldoutEval {
-                    stamp_ns: frame.stamp_ns,
-                    psnr_db: psnr(&render, &frame.rgb),
-                    ssim: ssim(&render, &frame.rgb, w, h, 3),
-                    t_world_camera: *pose,
-                    render,
-                    target: frame.rgb.clone(),
-                }
-            })
+            .map(|(stamp, rgb8, pose)| self.score(*stamp, rgb8.iter().map(|&v| f32::from(v) / 255.0).collect(), pose))
             .collect()
+    }
+
+    fn score(&self, stamp_ns: i64, target: Vec<f32>, pose: &Isometry3<f64>) -> HeldoutEval {
+        let out = self.mapper.renderer.render(&self.mapper.gaussians, &pose.inverse());
+        let cam = self.mapper.renderer.camera;
+        let render: Vec<f32> = out.color.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+        HeldoutEval {
+            stamp_ns,
+            psnr_db: psnr(&render, &target),
+            ssim: ssim(&render, &target, cam.width, cam.height, 3),
+            t_world_camera: *pose,
+            render,
+            target,
+        }
+    }
+
+    /// Every frame's tracked pose, in arrival order (held-out frames included).
+    pub fn poses(&self) -> &[Isometry3<f64>] {
+        &self.poses
     }
 }
 

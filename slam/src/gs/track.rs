@@ -153,7 +153,7 @@ mod tests {
         }
         let r = Renderer::new(cam);
         let out = r.render(&g, &Isometry3::identity());
-        let frame = Frame { stamp_ns: 0, rgb: out.color, depth: out.depth, camera: cam };
+        let frame = Frame { stamp_ns: 0, rgb: out.color, depth: out.depth, camera: cam, fill_depth_holes: true };
         (r, g, frame)
     }
 
