@@ -75,13 +75,24 @@ fn real_rgbd_frames_map_from_perturbed_priors() {
 fn real_rgbd_frames_track_without_any_prior() {
     let dir = tempfile::tempdir().expect("tmp");
     let d = data();
-    // 30 frames: from frame 34 on this tracking no longer corrects the constant-velocity guess at 320×240 and the
-    // error grows without bound (docs/gaussian-map.md: the own-tracking floor over 300 frames is not met).
-    let mut args = vec!["--rgbd", d.to_str().expect("utf-8"), "--max-frames", "30", "--no-odometry"];
+    // 44 frames: from about frame 34 on this tracking no longer corrects the constant-velocity guess at 320×240 and
+    // the error grows each frame (docs/gaussian-map.md: the own-tracking floor over 300 frames is not met). The run
+    // must then say so and keep its map: the lost frames are neither mapped nor scored, and without a prior every
+    // frame after the first lost one is lost.
+    let mut args = vec!["--rgbd", d.to_str().expect("utf-8"), "--max-frames", "44", "--no-odometry"];
     args.extend(K);
     let j = map(&args, &dir.path().join("out")).expect("maps");
     eprintln!("{j:#}");
     assert_eq!(j["prior"], "none (constant velocity)");
+    let lost: Vec<bool> = j["per_frame"].as_array().expect("per_frame").iter().map(|f| f["lost"] == true).collect();
+    assert_eq!(lost.len(), 44);
+    let first = lost.iter().position(|&l| l).unwrap_or(lost.len());
+    assert!(first >= 30, "tracking kept only {first} frames");
+    assert!(lost[first..].iter().all(|&l| l), "a frame after a lost one was tracked from nothing: {lost:?}");
+    assert_eq!(j["lost_frames"].as_u64(), Some((lost.len() - first) as u64));
+    assert!(j["gaussians"].as_u64().is_some_and(|g| g < 150_000), "the map grew from lost frames: {}", j["gaussians"]);
+    // Over the frames it kept: ATE within the 2 cm, and the map renders the held-out ones well.
+    assert_eq!(j["ate"]["poses"].as_u64(), Some(first as u64));
     assert!(f(&j, &["ate", "rmse_cm"]) <= 2.0, "ATE {}", j["ate"]);
     assert!(f(&j, &["psnr_db"]) >= 24.0, "held-out PSNR {}", j["psnr_db"]);
 }

@@ -349,9 +349,14 @@ pub(super) struct Acc {
     pub err_prior: Vec<(f64, f64)>,
     pub err_tracked: Vec<(f64, f64)>,
     pub align: Option<Isometry3<f64>>,
-    /// The tracked camera poses (for the ATE against the data set's).
+    /// The tracked camera poses of the frames tracking did not lose (for the ATE against the data set's).
     pub tracked: Vec<(Stamp, Isometry3<f64>)>,
+    /// Per frame: what tracking saw (the summary's `per_frame`, where a lost track shows first).
+    pub per_frame: Vec<Value>,
     pub fusion: FusionStats,
+    /// Frames tracking lost (not mapped), and the first of them.
+    pub lost: usize,
+    pub first_lost: Option<i64>,
 }
 
 impl Acc {
@@ -374,7 +379,29 @@ impl Acc {
         if rep.heldout {
             self.heldout += 1;
         }
-        self.tracked.push((Stamp(rep.stamp_ns), rep.t_world_camera));
+        if rep.lost {
+            if self.lost == 0 {
+                tracing::warn!(
+                    "tracking lost the frame at {:.3} s (its loss is far above the recent frames'): it is not mapped",
+                    rep.stamp_ns as f64 * 1e-9
+                );
+            }
+            self.lost += 1;
+            self.first_lost.get_or_insert(rep.stamp_ns);
+        }
+        if !rep.lost {
+            self.tracked.push((Stamp(rep.stamp_ns), rep.t_world_camera));
+        }
+        let moved = pose_error(&rep.t_world_camera_initial, &rep.t_world_camera);
+        self.per_frame.push(json!({
+            "stamp_ns": rep.stamp_ns,
+            "heldout": rep.heldout,
+            "lost": rep.lost,
+            "masked_pixels": rep.track.as_ref().map(|t| t.masked_pixels),
+            "track_loss": rep.track.as_ref().map(|t| [t.loss_initial, t.loss_final]),
+            "track_moved_cm_deg": [moved.0 * 100.0, moved.1.to_degrees()],
+            "gaussians_added": rep.map.as_ref().map(|m| m.added),
+        }));
     }
 }
 
@@ -410,10 +437,13 @@ pub(super) fn finish_variant(
         "frames": acc.frames,
         "heldout_frames": acc.heldout,
         "mapped_frames": acc.ms_map.len(),
+        "lost_frames": acc.lost,
+        "first_lost_stamp_ns": acc.first_lost,
         "psnr_db": mean(&psnr),
         "ssim": mean(&ssim),
         "lpips": Value::Null,
         "heldout": per_frame,
+        "per_frame": acc.per_frame,
         "training_views": {
             "protocol": "mapped frames rendered from the final map at their tracked poses (SplaTAM, MonoGS)",
             "every": slam.opts.train_eval_every,

@@ -173,6 +173,7 @@ pub(super) fn run_variant(
         acc.add(&rep);
         if let Some(gt) = gt
             && acc.frames > 1
+            && !rep.lost
         {
             acc.err_prior.push(pose_error(&rep.t_world_camera_initial, &gt));
             acc.err_tracked.push(pose_error(&rep.t_world_camera, &gt));
@@ -186,15 +187,18 @@ pub(super) fn run_variant(
     let mut summary = finish_variant(&mut slam, &acc, out_dir, &heldout_dir, &camera)?;
     let traj_path = out_dir.join("trajectory.tum");
     slam::eval::traj::write_tum(&traj_path, &acc.tracked)?;
-    let ate = if truth.len() >= 3 {
-        let m = slam::eval::traj::evaluate(&acc.tracked, &truth)?;
-        json!({
+    // The ATE is a figure of the run, not a condition of it: where it cannot be computed the summary says why.
+    let ate = match slam::eval::traj::evaluate(&acc.tracked, &truth) {
+        Ok(m) => json!({
             "rmse_cm": m.ate.rmse * 100.0, "mean_cm": m.ate.mean * 100.0, "median_cm": m.ate.median * 100.0,
             "max_cm": m.ate.max * 100.0, "poses": m.ate.count, "path_m": m.path_length_m,
             "against": format!("{}'s poses", seq.layout.name()),
-        })
-    } else {
-        Value::Null
+        }),
+        Err(e) if truth.is_empty() => json!({ "error": format!("the data set has no poses ({e})") }),
+        Err(e) => {
+            tracing::warn!("ATE: {e}");
+            json!({ "error": e.to_string() })
+        }
     };
     let ms_track = mean(&acc.ms_track).unwrap_or(0.0);
     let ms_map = mean(&acc.ms_map).unwrap_or(0.0);

@@ -69,6 +69,10 @@ pub struct TrackConfig {
     /// Extra L1 terms on depth and colour (0 = the paper's gradient losses only).
     pub w_depth_l1: f32,
     pub w_rgb_l1: f32,
+    /// A frame whose loss after tracking exceeds this many times the median of the last 20 tracked frames' is
+    /// **lost**: it is not mapped (a frame mapped from a wrong pose corrupts what the map had; a diverged own-tracking
+    /// run seeded 1.3·10⁷ Gaussians) and the run says so. 0 = never. The median needs 5 frames first.
+    pub lost_loss_factor: f32,
 }
 
 impl Default for TrackConfig {
@@ -81,6 +85,7 @@ impl Default for TrackConfig {
             silhouette_threshold: 0.99,
             w_depth_l1: 1.0,
             w_rgb_l1: 0.0,
+            lost_loss_factor: 2.5,
         }
     }
 }
@@ -237,6 +242,7 @@ impl GsConfig {
             ("lambda_rgb", self.lambda_rgb),
             ("track.w_depth_l1", self.track.w_depth_l1),
             ("track.w_rgb_l1", self.track.w_rgb_l1),
+            ("track.lost_loss_factor", self.track.lost_loss_factor),
             ("map.alpha_opacity", self.map.alpha_opacity),
             ("map.beta_ssim", self.map.beta_ssim),
             ("map.w_depth_l1", self.map.w_depth_l1),

@@ -41,6 +41,9 @@ impl Default for PipelineOptions {
 pub struct FrameReport {
     pub stamp_ns: i64,
     pub heldout: bool,
+    /// Tracking lost the frame ([`super::TrackConfig::lost_loss_factor`]; without a prior, every frame after the
+    /// first lost one): it was not mapped, and its pose is not to be trusted.
+    pub lost: bool,
     /// The pose tracking started from and the one it returned.
     pub t_world_camera_initial: Isometry3<f64>,
     pub t_world_camera: Isometry3<f64>,
@@ -64,6 +67,11 @@ pub struct GsSlam {
     /// 8-bit is what the image was), tracked pose.
     train_views: Vec<(i64, Vec<u8>, Isometry3<f64>)>,
     mapped: usize,
+    /// The last tracked frames' final losses (lost frames not included).
+    recent_losses: std::collections::VecDeque<f64>,
+    /// Without a prior, once tracking has lost a frame there is nothing to find the next one from (no
+    /// relocalisation): every frame after it is lost too, and the map keeps what it had.
+    lost_for_good: bool,
 }
 
 impl GsSlam {
@@ -77,6 +85,8 @@ impl GsSlam {
             heldout: Vec::new(),
             train_views: Vec::new(),
             mapped: 0,
+            recent_losses: std::collections::VecDeque::new(),
+            lost_for_good: false,
         }
     }
 
@@ -112,9 +122,18 @@ impl GsSlam {
         let ms_tracking = t0.elapsed().as_secs_f64() * 1e3;
         let pose = tracked.as_ref().map_or(initial, |t| t.t_world_camera);
         self.poses.push(pose);
+        let lost = self.lost_for_good || tracked.as_ref().is_some_and(|t| self.is_lost(t.loss_final));
+        self.lost_for_good |= lost && !self.opts.use_prior;
+        if let Some(t) = tracked.as_ref().filter(|_| !lost) {
+            self.recent_losses.push_back(t.loss_final);
+            if self.recent_losses.len() > 20 {
+                self.recent_losses.pop_front();
+            }
+        }
         let mut report = FrameReport {
             stamp_ns: frame.stamp_ns,
             heldout,
+            lost,
             t_world_camera_initial: initial,
             t_world_camera: pose,
             track: tracked,
@@ -122,7 +141,10 @@ impl GsSlam {
             ms_tracking,
             ms_mapping: 0.0,
         };
-        if heldout {
+        if lost {
+            // Neither mapped nor scored: a render at a lost pose measures the tracking failure, which the report
+            // carries, not the map.
+        } else if heldout {
             self.heldout.push((frame.clone(), pose));
         } else {
             let t1 = Instant::now();
@@ -135,6 +157,19 @@ impl GsSlam {
             self.mapped += 1;
         }
         report
+    }
+
+    /// Whether a tracked loss is far above the recent ones (`track.lost_loss_factor` × their median).
+    fn is_lost(&self, loss: f64) -> bool {
+        let k = f64::from(self.cfg.track.lost_loss_factor);
+        if k <= 0.0 || self.recent_losses.len() < 5 {
+            return false;
+        }
+        let mut v: Vec<f64> = self.recent_losses.iter().copied().collect();
+        let mid = v.len() / 2;
+        let median = *v.select_nth_unstable_by(mid, f64::total_cmp).1;
+        // A NaN loss is lost too.
+        loss.is_nan() || loss > k * median
     }
 
     /// Ends the sequence: the final map refinement over the keyframes (`map.final_iterations` steps); returns its
