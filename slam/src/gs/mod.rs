@@ -69,9 +69,10 @@ pub struct TrackConfig {
     /// Extra L1 terms on depth and colour (0 = the paper's gradient losses only).
     pub w_depth_l1: f32,
     pub w_rgb_l1: f32,
-    /// A frame whose loss after tracking exceeds this many times the median of the last 20 tracked frames' is
-    /// **lost**: it is not mapped (a frame mapped from a wrong pose corrupts what the map had; a diverged own-tracking
-    /// run seeded 1.3·10⁷ Gaussians) and the run says so. 0 = never. The median needs 5 frames first.
+    /// Without a prior (own tracking), a frame whose loss after tracking exceeds this many times the median of the
+    /// last 20 tracked frames' is **lost**, and so is every frame after it (there is no relocalisation): not mapped
+    /// (a frame mapped from a wrong pose corrupts what the map had; a diverged own-tracking run seeded 1.3·10⁷
+    /// Gaussians) and the run says so. 0 = never. The median needs 5 frames first.
     pub lost_loss_factor: f32,
 }
 

@@ -41,8 +41,8 @@ impl Default for PipelineOptions {
 pub struct FrameReport {
     pub stamp_ns: i64,
     pub heldout: bool,
-    /// Tracking lost the frame ([`super::TrackConfig::lost_loss_factor`]; without a prior, every frame after the
-    /// first lost one): it was not mapped, and its pose is not to be trusted.
+    /// Without a prior, tracking lost the frame ([`super::TrackConfig::lost_loss_factor`]; every frame after the
+    /// first lost one is lost too): it was neither mapped nor scored, and its pose is not to be trusted.
     pub lost: bool,
     /// The pose tracking started from and the one it returned.
     pub t_world_camera_initial: Isometry3<f64>,
@@ -122,8 +122,13 @@ impl GsSlam {
         let ms_tracking = t0.elapsed().as_secs_f64() * 1e3;
         let pose = tracked.as_ref().map_or(initial, |t| t.t_world_camera);
         self.poses.push(pose);
-        let lost = self.lost_for_good || tracked.as_ref().is_some_and(|t| self.is_lost(t.loss_final));
-        self.lost_for_good |= lost && !self.opts.use_prior;
+        // Only without a prior: there each frame starts from the last ones' poses, so one bad frame runs away (on
+        // 7-Scenes the error doubled each frame from frame 34). With the odometry's prior every frame starts from
+        // an independent pose, and a frame whose loss jumps there is evidence the runtime's online recalibration
+        // acts on (a bent camera bracket), not a lost track: it is mapped and scored as before.
+        let lost = !self.opts.use_prior
+            && (self.lost_for_good || tracked.as_ref().is_some_and(|t| self.is_lost(t.loss_final)));
+        self.lost_for_good |= lost;
         if let Some(t) = tracked.as_ref().filter(|_| !lost) {
             self.recent_losses.push_back(t.loss_final);
             if self.recent_losses.len() > 20 {
