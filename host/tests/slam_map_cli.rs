@@ -12,6 +12,17 @@ use msgs::{Recording, topics};
 
 mod plots;
 
+/// The shipped camera at 1/`factor` of its resolution (pixel centres kept at integers).
+fn shrink_camera(cfg: &mut SensorsConfig, factor: f64) {
+    let c = &mut cfg.camera;
+    c.width = (f64::from(c.width) / factor).round() as _;
+    c.height = (f64::from(c.height) / factor).round() as _;
+    c.fx /= factor;
+    c.fy /= factor;
+    c.cx = (c.cx + 0.5) / factor - 0.5;
+    c.cy = (c.cy + 0.5) / factor - 0.5;
+}
+
 #[test]
 fn map_writes_ply_heldout_pngs_and_json() {
     let root = humanoid_tests::workspace_root();
@@ -19,12 +30,7 @@ fn map_writes_ply_heldout_pngs_and_json() {
     let world = World::load(&root.join("config/worlds/lab.toml")).expect("world");
     let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot");
     let mut cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors");
-    cfg.camera.width = 320;
-    cfg.camera.height = 240;
-    cfg.camera.fx /= 2.0;
-    cfg.camera.fy /= 2.0;
-    cfg.camera.cx = (cfg.camera.cx + 0.5) / 2.0 - 0.5;
-    cfg.camera.cy = (cfg.camera.cy + 0.5) / 2.0 - 0.5;
+    shrink_camera(&mut cfg, 2.0);
     cfg.camera.rate_hz = 10.0;
     cfg.motion.still_s = 0.3;
     let motion = ScriptedMotion::new(&cfg.motion, &world, &model, 2).expect("motion");
@@ -120,12 +126,7 @@ fn map_places_images_by_the_odometry() {
     let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot");
     let mut cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors");
     // 160×120 at 3 Hz: enough images for the map after the odometry's still start, cheap to map.
-    cfg.camera.width = 160;
-    cfg.camera.height = 120;
-    cfg.camera.fx /= 4.0;
-    cfg.camera.fy /= 4.0;
-    cfg.camera.cx = (cfg.camera.cx + 0.5) / 4.0 - 0.5;
-    cfg.camera.cy = (cfg.camera.cy + 0.5) / 4.0 - 0.5;
+    shrink_camera(&mut cfg, 4.0);
     cfg.camera.rate_hz = 3.0;
     cfg.motion.still_s = 1.5;
     cfg.motion.ramp_s = 0.5;
@@ -170,12 +171,7 @@ fn map_takes_depth_from_the_camera_alone_or_fused_with_the_lidar() {
     let world = World::load(&root.join("config/worlds/lab.toml")).expect("world");
     let model = RobotModel::load(&root.join("config/robot.toml")).expect("robot");
     let mut cfg = SensorsConfig::load(&root.join("config/sensors.toml")).expect("sensors");
-    cfg.camera.width = 160;
-    cfg.camera.height = 120;
-    cfg.camera.fx /= 4.0;
-    cfg.camera.fy /= 4.0;
-    cfg.camera.cx = (cfg.camera.cx + 0.5) / 4.0 - 0.5;
-    cfg.camera.cy = (cfg.camera.cy + 0.5) / 4.0 - 0.5;
+    shrink_camera(&mut cfg, 4.0);
     cfg.camera.rate_hz = 10.0;
     cfg.motion.still_s = 0.3;
     let motion = ScriptedMotion::new(&cfg.motion, &world, &model, 3).expect("motion");

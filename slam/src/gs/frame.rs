@@ -183,13 +183,22 @@ pub fn project_depth(
     cam: &PinholeCamera,
     splat: usize,
 ) -> Vec<f32> {
+    let t: Isometry3<f32> = t_camera_world.cast();
+    zbuffer(points_world.iter().map(|p| t * p), cam, splat)
+}
+
+/// Points in the camera's frame projected with a z-buffer: nearest point per pixel, each covering a
+/// `splat`×`splat` square; NaN where nothing falls. Points nearer than the renderer's near plane are dropped.
+pub(crate) fn zbuffer(
+    points_camera: impl IntoIterator<Item = Point3<f32>>,
+    cam: &PinholeCamera,
+    splat: usize,
+) -> Vec<f32> {
     let (w, h) = (cam.width, cam.height);
     let mut depth = vec![f32::INFINITY; w * h];
-    let t: Isometry3<f32> = t_camera_world.cast();
     let half = (splat as isize - 1) / 2;
     let extra = splat as isize - 1 - half;
-    for p in points_world {
-        let pc = t * p;
+    for pc in points_camera {
         if pc.z < super::render::NEAR_M {
             continue;
         }

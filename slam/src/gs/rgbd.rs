@@ -88,46 +88,19 @@ pub fn depth_into_colour(depth_m: &[f32], sensor: &DepthSensor, colour: &Pinhole
             reason: format!("{} values for a {}×{} depth camera", depth_m.len(), dc.width, dc.height),
         });
     }
-    let (w, h) = (colour.width, colour.height);
     let identity = sensor.t_colour_depth == Isometry3::identity();
     // The same pixels (registered at the same resolution): a copy with the invalid ones NaN.
     if identity && dc == *colour {
         return Ok(depth_m.iter().map(|&z| if sensor.valid(z) { z } else { f32::NAN }).collect());
     }
     let ratio = (colour.fx / dc.fx).max(colour.fy / dc.fy);
-    let splat = (ratio.ceil() as isize).max(1) + isize::from(!identity && ratio >= 0.75);
-    let half = (splat - 1) / 2;
-    let extra = splat - 1 - half;
+    let splat = (ratio.ceil() as usize).max(1) + usize::from(!identity && ratio >= 0.75);
     let t: Isometry3<f32> = sensor.t_colour_depth.cast();
-    let mut out = vec![f32::INFINITY; w * h];
-    for v in 0..dc.height {
-        for u in 0..dc.width {
-            let z = depth_m[v * dc.width + u];
-            if !sensor.valid(z) {
-                continue;
-            }
-            let p = t * Point3::new((u as f32 - dc.cx) / dc.fx * z, (v as f32 - dc.cy) / dc.fy * z, z);
-            if p.z < super::render::NEAR_M {
-                continue;
-            }
-            let cu = (colour.fx * p.x / p.z + colour.cx).round() as isize;
-            let cv = (colour.fy * p.y / p.z + colour.cy).round() as isize;
-            for vv in (cv - half).max(0)..=(cv + extra).min(h as isize - 1) {
-                for uu in (cu - half).max(0)..=(cu + extra).min(w as isize - 1) {
-                    let i = vv as usize * w + uu as usize;
-                    if p.z < out[i] {
-                        out[i] = p.z;
-                    }
-                }
-            }
-        }
-    }
-    for d in &mut out {
-        if !d.is_finite() {
-            *d = f32::NAN;
-        }
-    }
-    Ok(out)
+    let points = (0..dc.height).flat_map(|v| (0..dc.width).map(move |u| (u, v))).filter_map(|(u, v)| {
+        let z = depth_m[v * dc.width + u];
+        sensor.valid(z).then(|| t * Point3::new((u as f32 - dc.cx) / dc.fx * z, (v as f32 - dc.cy) / dc.fy * z, z))
+    });
+    Ok(super::frame::zbuffer(points, colour, splat))
 }
 
 /// A depth image registered to a colour image that has lens distortion `k` (TUM RGB-D's Freiburg 1 and 2), resampled
